@@ -1,0 +1,15 @@
+"""PocketDP3 for LeRobot: a pocket-scale 3D diffusion policy (point clouds, Diffusion Mixer, 2-step DDIM).
+
+Importing this package registers the `pocketdp3` policy config and the `metaworld_pointcloud` env config.
+"""
+
+from .configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
+
+__all__ = ["OBS_POINTCLOUD", "PocketDP3Config"]
+
+try:  # the env config registers `metaworld_pointcloud`; it imports no simulator at module level
+    from .envs import metaworld as _metaworld_env  # noqa: F401
+except ImportError as err:  # pragma: no cover - the env module is optional for the policy itself
+    import logging
+
+    logging.getLogger(__name__).debug("metaworld_pointcloud env not registered: %s", err)
