@@ -4,8 +4,9 @@ Importing this package registers the `pocketdp3` policy config and the `metaworl
 """
 
 from .configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
+from .processor_pocketdp3 import PointCloudBatchStep  # registers the processor step for loading
 
-__all__ = ["OBS_POINTCLOUD", "PocketDP3Config"]
+__all__ = ["OBS_POINTCLOUD", "PocketDP3Config", "PointCloudBatchStep"]
 
 try:  # the env config registers `metaworld_pointcloud`; it imports no simulator at module level
     from .envs import metaworld as _metaworld_env  # noqa: F401
