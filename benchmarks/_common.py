@@ -1,0 +1,244 @@
+"""Helpers shared by the benchmark scripts: machine description, timing, tables, result files, configs.
+
+Shapes are MetaWorld's throughout: point cloud (512, 3), state (9,), action (4,), image (3, 128, 128).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import time
+from collections.abc import Callable, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")  # benchmarks never reach the Hub
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+N_POINTS = 512
+STATE_DIM = 9
+ACTION_DIM = 4
+IMAGE_SHAPE = (3, 128, 128)
+DEPTH_SHAPE = (128, 128)
+
+OBS_POINTCLOUD = "observation.pointcloud"
+OBS_STATE = "observation.state"
+OBS_IMAGE = "observation.image"
+ACTION = "action"
+
+
+# --------------------------------------------------------------------------------------------------
+# Command line and machine
+# --------------------------------------------------------------------------------------------------
+
+
+def base_parser(description: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where the models run")
+    parser.add_argument("--quick", action="store_true", help="few calls, for a smoke test (numbers are noisy)")
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (set explicitly)")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="folder for the markdown and JSON results")
+    parser.add_argument("--tag", default="", help="suffix of the result file names (default: the device)")
+    return parser
+
+
+def setup(args: argparse.Namespace) -> torch.device:
+    """Sets the torch thread count and checks the device. Returns the torch device."""
+    torch.set_num_threads(args.threads)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda was asked for but torch.cuda.is_available() is False")
+    return torch.device(args.device)
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+                             capture_output=True, text=True, timeout=5, check=True)
+        return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def machine_info(device: torch.device | str) -> dict[str, Any]:
+    """What the numbers were measured on: CPU model, cores, threads, versions, GPU name if any."""
+    import diffusers
+    import lerobot
+
+    info: dict[str, Any] = {
+        "date_utc": datetime.now(UTC).strftime("%Y-%m-%d %H:%M"),
+        "cpu": _cpu_model(),
+        "cpu_cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "lerobot": lerobot.__version__,
+        "diffusers": diffusers.__version__,
+        "device": str(device),
+        "git_commit": _git_commit(),
+    }
+    try:
+        info["load_avg_1min_at_start"] = round(os.getloadavg()[0], 2)
+    except OSError:
+        pass
+    if str(device).startswith("cuda"):
+        info["gpu"] = torch.cuda.get_device_name(0)
+    return info
+
+
+def machine_markdown(info: dict[str, Any]) -> str:
+    parts = [f"{info['cpu']} ({info['cpu_cores']} cores)", f"torch {info['torch']}",
+             f"{info['torch_threads']} torch threads", f"lerobot {info['lerobot']}",
+             f"device {info['device']}"]
+    if "gpu" in info:
+        parts.append(f"GPU {info['gpu']}")
+    if "load_avg_1min_at_start" in info:
+        parts.append(f"1-min load average at start {info['load_avg_1min_at_start']}")
+    return "Machine: " + ", ".join(parts) + f"; measured {info['date_utc']} UTC, commit {info['git_commit']}."
+
+
+# --------------------------------------------------------------------------------------------------
+# Timing, tables, result files
+# --------------------------------------------------------------------------------------------------
+
+
+def sync(device: torch.device | str) -> None:
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def summarize(seconds: Sequence[float]) -> dict[str, float]:
+    """Median, p90, mean (milliseconds) and count of a list of durations in seconds."""
+    ms = sorted(1000.0 * s for s in seconds)
+    n = len(ms)
+    p90 = ms[min(n - 1, max(0, int(round(0.9 * (n - 1)))))]
+    return {"median_ms": statistics.median(ms), "p90_ms": p90, "mean_ms": statistics.fmean(ms), "n": n}
+
+
+def time_calls(fn: Callable[[], Any], n_calls: int, n_warmup: int, device: torch.device | str) -> list[float]:
+    """Durations (seconds) of `n_calls` calls of `fn` after `n_warmup` untimed ones."""
+    for _ in range(n_warmup):
+        fn()
+    sync(device)
+    out = []
+    for _ in range(n_calls):
+        t0 = time.perf_counter()
+        fn()
+        sync(device)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def fmt(x: float | int | None, digits: int = 2) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, int):
+        return f"{x:,}"
+    if abs(x) >= 1000:
+        return f"{x:,.0f}"
+    if abs(x) >= 100:
+        return f"{x:.1f}"
+    return f"{x:.{digits}f}"
+
+
+def md_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    cells = [[str(c) for c in r] for r in rows]
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in cells]
+    return "\n".join(lines)
+
+
+def write_results(args: argparse.Namespace, name: str, title: str, body_md: str, data: dict[str, Any],
+                  machine: dict[str, Any]) -> tuple[Path, Path]:
+    """Writes `<out>/<name>_<tag>.md` and `.json`; prints the markdown. Returns both paths."""
+    tag = args.tag or args.device
+    args.out.mkdir(parents=True, exist_ok=True)
+    md_path, json_path = args.out / f"{name}_{tag}.md", args.out / f"{name}_{tag}.json"
+    cmd = "python -m benchmarks." + name + "".join(
+        f" --{k.replace('_', '-')}" + ("" if v is True else f" {v}")
+        for k, v in sorted(vars(args).items())
+        if k not in ("out",) and v not in (False, None, "")
+    )
+    text = f"## {title}\n\n{machine_markdown(machine)}\n\nCommand: `{cmd}`\n\n{body_md}\n"
+    md_path.write_text(text)
+    json_path.write_text(json.dumps({"benchmark": name, "command": cmd, "machine": machine, **data},
+                                    indent=2, default=str) + "\n")
+    print(text)
+    print(f"wrote {md_path} and {json_path}")
+    return md_path, json_path
+
+
+# --------------------------------------------------------------------------------------------------
+# Configs and stats with MetaWorld shapes
+# --------------------------------------------------------------------------------------------------
+
+
+def pocketdp3_config(variant: str = "tiny", num_inference_steps: int = 2, device: str = "cpu", **kwargs):
+    """PocketDP3Config for pointcloud (512, 3), state (9,), action (4,)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
+
+    return PocketDP3Config(
+        input_features={OBS_POINTCLOUD: PolicyFeature(FeatureType.STATE, (N_POINTS, 3)),
+                        OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,))},
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+        variant=variant, num_inference_steps=num_inference_steps, device=device, **kwargs,
+    )
+
+
+def diffusion_config(scheduler: str = "DDPM", num_inference_steps: int | None = None, device: str = "cpu"):
+    """LeRobot DiffusionConfig for image (3, 128, 128) + state (9,) -> action (4,), its defaults otherwise.
+
+    `pretrained_backbone_weights=None`: the ResNet-18 starts from random weights and nothing is downloaded.
+    """
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    return DiffusionConfig(
+        input_features={OBS_IMAGE: PolicyFeature(FeatureType.VISUAL, IMAGE_SHAPE),
+                        OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,))},
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+        pretrained_backbone_weights=None, noise_scheduler_type=scheduler,
+        num_inference_steps=num_inference_steps, device=device,
+    )
+
+
+def metaworld_like_stats() -> dict[str, dict[str, torch.Tensor]]:
+    """Dataset stats of MetaWorld-like ranges (workspace box, end-effector positions, actions in [-1, 1])."""
+    def mm(lo, hi):
+        lo_t, hi_t = torch.tensor(lo, dtype=torch.float32), torch.tensor(hi, dtype=torch.float32)
+        return {"min": lo_t, "max": hi_t, "mean": (lo_t + hi_t) / 2, "std": (hi_t - lo_t) / 4}
+
+    state_lo = [-0.5, 0.3, 0.0] * 3
+    state_hi = [0.5, 0.9, 0.4] * 3
+    stats = {
+        OBS_POINTCLOUD: mm([-0.55, 0.25, 0.005], [0.55, 0.95, 0.7]),
+        OBS_STATE: mm(state_lo, state_hi),
+        ACTION: mm([-1.0] * ACTION_DIM, [1.0] * ACTION_DIM),
+    }
+    img = {"min": torch.zeros(3, 1, 1), "max": torch.ones(3, 1, 1),
+           "mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}
+    stats[OBS_IMAGE] = img
+    return stats
+
+
+def count_params(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
