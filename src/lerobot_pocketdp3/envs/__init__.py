@@ -1,0 +1,27 @@
+"""Simulated environments with point-cloud observations.
+
+Importing this package registers ``metaworld_pointcloud`` as a LeRobot env type; MuJoCo and
+MetaWorld themselves are imported only when an env first resets.
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+
+from lerobot_pocketdp3.envs.metaworld import (  # noqa: E402
+    MetaWorldPointCloudEnv,
+    MetaWorldPointCloudEnvConfig,
+    MetaWorldPointCloudEnvFactory,
+    RenderingUnavailableError,
+)
+from lerobot_pocketdp3.envs.metaworld_tasks import TASKS, MetaWorldTask, get_task  # noqa: E402
+
+__all__ = [
+    "TASKS",
+    "MetaWorldPointCloudEnv",
+    "MetaWorldPointCloudEnvConfig",
+    "MetaWorldPointCloudEnvFactory",
+    "MetaWorldTask",
+    "RenderingUnavailableError",
+    "get_task",
+]

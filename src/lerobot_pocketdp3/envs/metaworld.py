@@ -1,0 +1,413 @@
+"""MetaWorld v3 with DP3 point-cloud observations, as a gymnasium env and a LeRobot ``EnvConfig``.
+
+Observation dict (one env; a vector env adds a leading batch axis):
+
+* ``pointcloud``: (N, 3) float32 world-frame points, N = ``n_points`` (512), from the task's depth
+  camera through :mod:`lerobot_pocketdp3.pointcloud` (crop box and camera from the task table);
+* ``agent_pos``: (9,) float32, DP3's state: the ``endEffector``, ``rightEndEffector`` and
+  ``leftEndEffector`` site positions;
+* ``pixels``: (H, W, 3) uint8 RGB from the same camera (128 x 128), present when ``use_pixels``.
+
+Actions are (4,) in [-1, 1]. Episodes are truncated after ``episode_length`` (200) steps and, by
+default, terminated at the first successful step; ``info["is_success"]`` is that step's success.
+``reset(seed=s)`` fixes object and goal placement: the same seed gives the same scene.
+
+The simulator and its renderer are built on the first ``reset()``, so the env object is cheap to
+create and pickles into LeRobot's async (forkserver) vector envs. ``MUJOCO_GL`` defaults to ``egl``
+(headless rendering through EGL; Mesa's llvmpipe on a machine without a GPU).
+
+With LeRobot: ``--env.type=metaworld_pointcloud --env.task=assembly-v3`` in lerobot-train and
+lerobot-eval (the plugin package imports :mod:`lerobot_pocketdp3.envs`, which registers the type).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+
+from dataclasses import dataclass, field  # noqa: E402
+from typing import Any  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.envs.configs import EnvConfig  # noqa: E402
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR  # noqa: E402
+
+from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task  # noqa: E402
+from lerobot_pocketdp3.pointcloud import (  # noqa: E402
+    DEFAULT_MIN_POINTS,
+    CameraIntrinsics,
+    CameraPose,
+    camera_rays,
+    crop_to_box,
+    depth_to_world_points,
+    sample_fixed_size,
+)
+
+__all__ = [
+    "ACTION_DIM",
+    "CONTROL_FPS",
+    "OBS_POINTCLOUD",
+    "STATE_DIM",
+    "STATE_SITES",
+    "MetaWorldPointCloudEnv",
+    "MetaWorldPointCloudEnvConfig",
+    "MetaWorldPointCloudEnvFactory",
+    "RenderingUnavailableError",
+]
+
+logger = logging.getLogger(__name__)
+
+ACTION_DIM = 4
+STATE_SITES = ("endEffector", "rightEndEffector", "leftEndEffector")
+STATE_DIM = 3 * len(STATE_SITES)
+CONTROL_FPS = 80
+"""MetaWorld's control rate: 5 MuJoCo steps of 2.5 ms per env step."""
+OBS_POINTCLOUD = f"{OBS_STR}.pointcloud"
+
+_FAST_RENDER_OFF_FLAGS = ("mjRND_SHADOW", "mjRND_REFLECTION")
+
+
+class RenderingUnavailableError(RuntimeError):
+    """MuJoCo cannot render offscreen on this machine."""
+
+
+def _rendering_error(err: BaseException) -> RenderingUnavailableError:
+    gl = os.environ.get("MUJOCO_GL", "")
+    return RenderingUnavailableError(
+        f"MuJoCo cannot render offscreen with MUJOCO_GL={gl!r} ({type(err).__name__}: {err}). "
+        "Headless machines need EGL: install Mesa's EGL driver (Debian/Ubuntu: "
+        "apt-get install libegl1 libgl1-mesa-dri) and keep MUJOCO_GL=egl, or use MUJOCO_GL=glfw "
+        "on a machine with a display."
+    )
+
+
+class _Simulation:
+    """The MetaWorld env, its renderer and the point-cloud stages; built once per env, lazily."""
+
+    def __init__(self, row: MetaWorldTask, n_points: int, image_size: int, use_pixels: bool, fast_render: bool) -> None:
+        try:
+            import mujoco
+        except Exception as err:  # an EGL/OSMesa problem surfaces at import time
+            raise _rendering_error(err) from err
+        try:
+            import metaworld.policies
+            from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+        except ImportError as err:
+            raise ImportError(
+                f"MetaWorld is not installed ({err}); install lerobot[metaworld]==0.6.1 with mujoco==3.3.0"
+            ) from err
+
+        self._mujoco = mujoco
+        self.row = row
+        self.n_points = n_points
+        self.use_pixels = use_pixels
+        self.fast_render = fast_render
+        # The goal-observable class: the plain one zeroes the goal in the state vector that some
+        # experts read (assembly's peg position, for one).
+        env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{row.name}-goal-observable"]()
+        env._freeze_rand_vec = False  # new placement on every reset ...
+        env.seeded_rand_vec = True  # ... drawn from env.np_random, which seed() resets
+        env.max_path_length = 10**9  # our step limit is the only one (MetaWorld's is 500)
+        self.env = env
+        self.expert_cls = getattr(metaworld.policies, row.expert)
+
+        model, data = env.model, env.data
+        cam = row.camera
+        self.cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam.name)
+        if self.cam_id < 0:
+            raise ValueError(f"task {row.name}: the MetaWorld model has no camera named {cam.name!r}")
+        if cam.position is not None:
+            model.cam_pos[self.cam_id] = cam.position
+        if cam.upright:  # turn 180 degrees about the optical axis (the camera's z)
+            quat = np.empty(4)
+            mujoco.mju_mulQuat(quat, model.cam_quat[self.cam_id].copy(), np.array([0.0, 0.0, 0.0, 1.0]))
+            model.cam_quat[self.cam_id] = quat
+        if fast_render:
+            model.vis.quality.offsamples = 0  # no multisampling: several times faster on llvmpipe
+        mujoco.mj_forward(model, data)
+
+        fovy = float(model.cam_fovy[self.cam_id])
+        self.intrinsics = CameraIntrinsics.from_fovy(fovy, width=image_size, height=image_size)
+        self.rays = camera_rays(self.intrinsics)
+        try:
+            self.renderer = mujoco.Renderer(model, height=image_size, width=image_size)
+        except Exception as err:
+            raise _rendering_error(err) from err
+        self.site_ids = [model.site(name).id for name in STATE_SITES]
+
+    def camera_pose(self) -> CameraPose:
+        data = self.env.data
+        return CameraPose.from_arrays(data.cam_xpos[self.cam_id], data.cam_xmat[self.cam_id])
+
+    def render(self, rgb: bool, depth: bool = True) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """RGB (H, W, 3) uint8 and metric depth (H, W) float32 of the current state, as asked."""
+        r = self.renderer
+        r.update_scene(self.env.data, camera=self.cam_id)
+        if self.fast_render:
+            for flag in _FAST_RENDER_OFF_FLAGS:
+                r.scene.flags[getattr(self._mujoco.mjtRndFlag, flag)] = False
+        image = r.render().copy() if rgb else None
+        depth_image = None
+        if depth:
+            r.enable_depth_rendering()
+            try:
+                depth_image = r.render().copy()
+            finally:
+                r.disable_depth_rendering()
+        return image, depth_image
+
+    def pointcloud(self, depth: np.ndarray) -> np.ndarray:
+        """(H, W) depth -> (n_points, 3) float32."""
+        points = depth_to_world_points(depth, self.intrinsics, self.camera_pose(), self.rays)
+        cropped = crop_to_box(points, self.row.box)
+        try:
+            return sample_fixed_size(cropped, self.n_points, min_points=DEFAULT_MIN_POINTS, box=self.row.box)
+        except ValueError as err:
+            raise ValueError(f"task {self.row.name}, camera {self.row.camera.name}: {err}") from err
+
+    def agent_pos(self) -> np.ndarray:
+        xpos = self.env.data.site_xpos
+        return np.concatenate([xpos[i] for i in self.site_ids]).astype(np.float32)
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.env.close()
+
+
+class MetaWorldPointCloudEnv(gym.Env):
+    """One MetaWorld v3 task with DP3 observations (see the module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
+
+    def __init__(
+        self,
+        task: str = "assembly-v3",
+        *,
+        n_points: int = 512,
+        image_size: int = 128,
+        episode_length: int = 200,
+        use_pixels: bool = True,
+        terminate_on_success: bool = True,
+        fast_render: bool = True,
+        render_mode: str | None = "rgb_array",
+    ) -> None:
+        super().__init__()
+        self.row = get_task(task)
+        for name, value in (("n_points", n_points), ("image_size", image_size)):
+            if value <= 0:
+                raise ValueError(f"{name} must be positive, got {value}")
+        if episode_length <= 0:
+            raise ValueError(f"episode_length must be positive, got {episode_length}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
+        self.task = self.row.name
+        self.task_description = self.row.name
+        self.n_points = n_points
+        self.image_size = image_size
+        self.episode_length = episode_length
+        self._max_episode_steps = episode_length  # read by lerobot-eval
+        self.use_pixels = use_pixels
+        self.terminate_on_success = terminate_on_success
+        self.fast_render = fast_render
+        self.render_mode = render_mode
+
+        obs = {
+            "pointcloud": spaces.Box(-np.inf, np.inf, shape=(n_points, 3), dtype=np.float32),
+            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float32),
+        }
+        if use_pixels:
+            obs["pixels"] = spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
+        self.observation_space = spaces.Dict(obs)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+
+        self._sim: _Simulation | None = None
+        self._raw_obs: np.ndarray | None = None
+        self._last_rgb: np.ndarray | None = None
+        self._steps = 0
+        self._success_steps = 0
+        self._needs_reset = True
+
+    # -- pickling: the simulator is rebuilt lazily in the new process ------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.update(_sim=None, _raw_obs=None, _last_rgb=None, _needs_reset=True)
+        return state
+
+    def _ensure_sim(self) -> _Simulation:
+        if self._sim is None:
+            self._sim = _Simulation(self.row, self.n_points, self.image_size, self.use_pixels, self.fast_render)
+        return self._sim
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        sim = self._ensure_sim()
+        rgb, depth = sim.render(rgb=self.use_pixels)
+        obs = {"pointcloud": sim.pointcloud(depth), "agent_pos": sim.agent_pos()}
+        if rgb is not None:
+            obs["pixels"] = rgb
+        self._last_rgb = rgb
+        return obs
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        super().reset(seed=seed)
+        sim = self._ensure_sim()
+        if seed is not None:
+            sim.env.seed(int(seed))  # MetaWorld's reset ignores its seed argument
+        self._raw_obs, _ = sim.env.reset()
+        sim._mujoco.mj_forward(sim.env.model, sim.env.data)  # some tasks move bodies in reset
+        self._steps = 0
+        self._success_steps = 0
+        self._needs_reset = False
+        return self._observe(), {"is_success": False, "success_steps": 0}
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._needs_reset or self._sim is None:
+            raise RuntimeError(f"{self.task}: call reset() before step() (and after an episode ends)")
+        act = np.asarray(action, dtype=np.float64).reshape(-1)
+        if act.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {np.shape(action)}")
+        if not np.all(np.isfinite(act)):
+            raise ValueError(f"action must be finite, got {act.tolist()}")
+        raw_obs, reward, _, _, mw_info = self._sim.env.step(np.clip(act, -1.0, 1.0))
+        self._raw_obs = raw_obs
+        self._steps += 1
+        success = bool(mw_info.get("success", 0.0))
+        self._success_steps += int(success)
+        terminated = success and self.terminate_on_success
+        truncated = self._steps >= self.episode_length and not terminated
+        self._needs_reset = terminated or truncated
+        info = {"is_success": success, "success_steps": self._success_steps}
+        return self._observe(), float(reward), terminated, truncated, info
+
+    def render(self) -> np.ndarray:
+        """The current RGB frame, (H, W, 3) uint8 (rendered on demand when ``use_pixels`` is off)."""
+        if self._last_rgb is not None:
+            return self._last_rgb
+        rgb, _ = self._ensure_sim().render(rgb=True, depth=False)
+        return rgb
+
+    # -- for the scripted expert (demo collection) -------------------------------------------------
+    @property
+    def expert_observation(self) -> np.ndarray:
+        """MetaWorld's own (39,) state vector with the goal, as the scripted experts expect."""
+        if self._raw_obs is None:
+            raise RuntimeError(f"{self.task}: call reset() first")
+        return self._raw_obs
+
+    def make_expert(self) -> Any:
+        """A fresh instance of the task's scripted expert (``metaworld.policies``)."""
+        return self._ensure_sim().expert_cls()
+
+    def close(self) -> None:
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+
+
+@dataclass(frozen=True)
+class MetaWorldPointCloudEnvFactory:
+    """Picklable env factory for vector envs: builds one env, frozen after its episode ends.
+
+    The freeze (LeRobot's ``FreezeAfterEpisodeEnd``) keeps a finished sub-env from simulating and
+    rendering while lerobot-eval waits for the others in its batch.
+    """
+
+    task: str
+    kwargs: tuple[tuple[str, Any], ...] = ()
+    freeze_after_episode_end: bool = True
+
+    def __call__(self) -> gym.Env:
+        env: gym.Env = MetaWorldPointCloudEnv(self.task, **dict(self.kwargs))
+        if self.freeze_after_episode_end:
+            from lerobot.envs.utils import FreezeAfterEpisodeEnd
+
+            env = FreezeAfterEpisodeEnd(env)
+        return env
+
+
+@EnvConfig.register_subclass("metaworld_pointcloud")
+@dataclass
+class MetaWorldPointCloudEnvConfig(EnvConfig):
+    """``--env.type=metaworld_pointcloud``: MetaWorld v3 with DP3 point clouds.
+
+    ``task`` is one task name or a comma-separated list (one vector env per task).
+    """
+
+    task: str = "assembly-v3"
+    fps: int = CONTROL_FPS
+    episode_length: int = 200
+    n_points: int = 512
+    image_size: int = 128
+    use_pixels: bool = True
+    terminate_on_success: bool = True
+    fast_render: bool = True
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
+    )
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {
+            ACTION: ACTION,
+            "pointcloud": OBS_POINTCLOUD,
+            "agent_pos": OBS_STATE,
+            "pixels": OBS_IMAGE,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        self.tasks  # noqa: B018  (validates the names: one clear error with close matches)
+        # FeatureType has no point-cloud member; LeRobot's dataset code also types it STATE.
+        self.features["pointcloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 3))
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))
+        if self.use_pixels:
+            self.features["pixels"] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
+            )
+        else:
+            self.features.pop("pixels", None)
+
+    @property
+    def tasks(self) -> list[str]:
+        names = [t.strip() for t in (self.task or "").split(",") if t.strip()]
+        if not names:
+            raise ValueError(f"env.task must name at least one MetaWorld v3 task, got {self.task!r}")
+        return [get_task(name).name for name in names]
+
+    @property
+    def gym_kwargs(self) -> dict[str, Any]:
+        return {
+            "n_points": self.n_points,
+            "image_size": self.image_size,
+            "episode_length": self.episode_length,
+            "use_pixels": self.use_pixels,
+            "terminate_on_success": self.terminate_on_success,
+            "fast_render": self.fast_render,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """{task name: {0: VectorEnv of n_envs copies}}; async envs start their workers by forkserver."""
+        if n_envs < 1:
+            raise ValueError(f"n_envs must be at least 1, got {n_envs}")
+        factory_kwargs = tuple(sorted(self.gym_kwargs.items()))
+        out: dict[str, dict[int, gym.vector.VectorEnv]] = {}
+        for task in self.tasks:
+            fns = [MetaWorldPointCloudEnvFactory(task, factory_kwargs) for _ in range(n_envs)]
+            if use_async_envs and n_envs > 1:
+                vec = gym.vector.AsyncVectorEnv(
+                    fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+                )
+            else:
+                vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+            out[task] = {0: vec}
+        return out
+
+    def get_env_processors(self):
+        """Identity: the observations already have the shapes and dtypes the policy expects."""
+        from lerobot.processor import PolicyProcessorPipeline
+
+        return PolicyProcessorPipeline(steps=[]), PolicyProcessorPipeline(steps=[])
