@@ -1,10 +1,10 @@
 """PocketDP3Config: the paper's defaults and errors that name what they got."""
 
 import pytest
-from conftest import make_config
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig
 
+from conftest import make_config
 from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
 
 

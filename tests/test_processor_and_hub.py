@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import make_batch, make_config
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
+from conftest import make_batch, make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
 

@@ -10,9 +10,9 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
-from synthetic import write_synthetic_dataset
 
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+from synthetic import write_synthetic_dataset
 
 BIN = Path(sys.executable).parent
 STUB = Path(__file__).parent / "hub_stub"

@@ -8,6 +8,10 @@ from .processor_pocketdp3 import PointCloudBatchStep  # registers the processor 
 
 __all__ = ["OBS_POINTCLOUD", "PocketDP3Config", "PointCloudBatchStep"]
 
+from . import fast_loading
+
+fast_loading.install()  # numeric dataset windows from numpy instead of python lists; POCKETDP3_FAST_LOADER=0 skips
+
 try:  # the env config registers `metaworld_pointcloud`; it imports no simulator at module level
     from .envs import metaworld as _metaworld_env  # noqa: F401
 except ImportError as err:  # pragma: no cover - the env module is optional for the policy itself
