@@ -180,9 +180,7 @@ def camera_rays(intrinsics: CameraIntrinsics) -> FloatArray:
     return rays.astype(np.float32)
 
 
-def depth_to_camera_points(
-    depth: NDArray, intrinsics: CameraIntrinsics, rays: FloatArray | None = None
-) -> FloatArray:
+def depth_to_camera_points(depth: NDArray, intrinsics: CameraIntrinsics, rays: FloatArray | None = None) -> FloatArray:
     """Back-project valid depth pixels into the camera frame.
 
     Args:
@@ -294,8 +292,7 @@ def sample_fixed_size(
     if k < need:
         where = f" inside the crop box {box}" if box is not None else ""
         raise ValueError(
-            f"only {k} points{where}, fewer than the minimum of {need}: "
-            "check the camera pose and the crop box"
+            f"only {k} points{where}, fewer than the minimum of {need}: check the camera pose and the crop box"
         )
     if k >= n_points:
         return farthest_point_sampling(pts, n_points, h=h)

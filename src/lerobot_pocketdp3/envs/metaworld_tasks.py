@@ -8,6 +8,13 @@ Camera and box follow DP3 (NOTES.md): MetaWorld's ``corner2`` camera moved to (0
 z > 0.005 drops it). ``corner2`` is mounted upside down in the MetaWorld model (its image's up
 vector points at the floor), so by default the camera is turned 180 degrees about its optical axis:
 the RGB image comes out upright and the point cloud, being in world coordinates, is unchanged.
+In hand-insert, pick-out-of-hole and sweep-into the table top is raised to z ~ 0.05 and stays in the
+cloud (its hole is part of the task).
+
+MetaWorld 3.0.0's scripted experts, 200 steps from seeds 0-9, episodes passing DP3's filter (success
+on >= 5 steps): 10/10 on 42 tasks; 9/10 on bin-picking, box-close, peg-insert-side, soccer and
+sweep-into; 8/10 on handle-press-side; 6/10 on stick-pull; 5/10 on push-back. None fails outright;
+collection skips a rejected seed and tries the next one.
 """
 
 from __future__ import annotations
@@ -103,13 +110,11 @@ _EXPERTS: dict[str, str] = {
     "window-open-v3": "SawyerWindowOpenV3Policy",
 }
 
-# Per-task departures from the defaults (fields of MetaWorldTask).
-_OVERRIDES: dict[str, dict[str, object]] = {
-    # The coffee machine stands at y = 0.96; keep all of it.
-    "coffee-button-v3": {"box": CropBox(low=(-0.55, 0.25, 0.005), high=(0.55, 1.1, 0.7))},
-    "coffee-pull-v3": {"box": CropBox(low=(-0.55, 0.25, 0.005), high=(0.55, 1.1, 0.7))},
-    "coffee-push-v3": {"box": CropBox(low=(-0.55, 0.25, 0.005), high=(0.55, 1.1, 0.7))},
-}
+# Per-task departures from the defaults (fields of MetaWorldTask), e.g.
+# "shelf-place-v3": {"box": CropBox(...)}. None are needed: the default box keeps 1,000-6,000 points
+# of every task's objects at reset (checked for seeds 0-2 of all 50 tasks), and widening it pulls in
+# the table's back rim (y ~ 1.0).
+_OVERRIDES: dict[str, dict[str, object]] = {}
 
 
 def _build() -> dict[str, MetaWorldTask]:

@@ -1,0 +1,383 @@
+"""Scripted-expert demonstrations of a MetaWorld v3 task as a LeRobotDataset v3 with point clouds.
+
+``lerobot-pocketdp3-collect --task assembly-v3 --episodes 10 --root DIR --repo-id local/mw-assembly``
+
+DP3's protocol: MetaWorld's scripted expert (``metaworld.policies``) acts for ``--max-steps`` (200)
+steps from a seeded reset; the episode is kept only if the task was solved on at least
+``--min-success-steps`` (5) of them, otherwise the next seed is tried, up to ``--max-retries``
+failed episodes in all. Seeds run ``--seed-start``, ``--seed-start + 1``, ... and the kept and the
+rejected seeds are written to ``meta/pocketdp3_collection.json`` inside the dataset.
+
+Dataset features (all frames of an episode; the recorded action is the expert's, clipped to the
+action space as the env applies it):
+
+* ``observation.pointcloud``: float32 (512, 3), world-frame xyz;
+* ``observation.state``: float32 (9,), end-effector and finger-site positions;
+* ``observation.image``: image (128, 128, 3), RGB from the depth camera;
+* ``action``: float32 (4,);
+* the task string is the task name (``assembly-v3``).
+
+fps is 80, MetaWorld's control rate (5 x 2.5 ms of simulation per step); DP3 itself stores no rate.
+
+The dataset is written into a hidden sibling directory (``.<name>.partial-*``) and renamed to
+``--root`` only once it is complete, so an interrupted run leaves nothing that looks finished. An
+existing ``--root`` is refused unless ``--overwrite``, which replaces it only after the new one is
+complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_pocketdp3.envs.metaworld import (
+    ACTION_DIM,
+    CONTROL_FPS,
+    OBS_POINTCLOUD,
+    STATE_DIM,
+    STATE_SITES,
+    MetaWorldPointCloudEnv,
+)
+from lerobot_pocketdp3.envs.metaworld_tasks import get_task
+
+__all__ = [
+    "COLLECTION_INFO_FILE",
+    "CollectConfig",
+    "CollectResult",
+    "CollectionError",
+    "Episode",
+    "collect",
+    "dataset_features",
+    "main",
+    "run_expert_episode",
+]
+
+logger = logging.getLogger(__name__)
+
+COLLECTION_INFO_FILE = "meta/pocketdp3_collection.json"
+OBS_STATE_KEY = "observation.state"
+OBS_IMAGE_KEY = "observation.image"
+
+
+class CollectionError(RuntimeError):
+    """The expert could not produce the requested number of successful episodes."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Everything one collection run needs."""
+
+    task: str
+    root: Path
+    repo_id: str
+    episodes: int = 10
+    seed_start: int = 0
+    max_retries: int = 20
+    """Failed expert episodes tolerated in all before giving up."""
+    max_steps: int = 200
+    """Episode length in env steps (DP3: 200)."""
+    min_success_steps: int = 5
+    """Keep an episode only if it succeeded on at least this many steps (DP3: 5)."""
+    n_points: int = 512
+    image_size: int = 128
+    overwrite: bool = False
+    image_writer_threads: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        get_task(self.task)  # unknown task: one clear error with close matches
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be at least 1, got {self.episodes}")
+        if self.max_steps < 2:
+            # A 1-frame episode has (N, 3)-shaped point-cloud stats, which breaks stats aggregation.
+            raise ValueError(f"max_steps must be at least 2, got {self.max_steps}")
+        if self.max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
+        if not 0 <= self.min_success_steps <= self.max_steps:
+            raise ValueError(
+                f"min_success_steps must be in [0, max_steps={self.max_steps}], got {self.min_success_steps}"
+            )
+        if self.seed_start < 0:
+            raise ValueError(f"seed_start must be >= 0, got {self.seed_start}")
+
+
+@dataclass
+class Episode:
+    """One expert rollout: ``frames`` hold the dataset features (no task string yet)."""
+
+    seed: int
+    frames: list[dict[str, np.ndarray]]
+    success_steps: int
+
+
+@dataclass
+class CollectResult:
+    """What :func:`collect` wrote, and how fast."""
+
+    root: Path
+    task: str
+    episodes: int
+    frames: int
+    seeds: list[int]
+    failed_seeds: list[int]
+    seconds: float
+    simulated_frames: int = 0
+    """Frames stepped in all, rejected episodes included."""
+    success_steps: list[int] = field(default_factory=list)
+
+    @property
+    def frames_per_second(self) -> float:
+        """Kept frames per second of wall time (simulation, rendering, point clouds and writing)."""
+        return self.frames / self.seconds if self.seconds > 0 else float("nan")
+
+
+def dataset_features(n_points: int = 512, image_size: int = 128) -> dict[str, dict]:
+    """The LeRobotDataset feature spec of a collection."""
+    return {
+        OBS_POINTCLOUD: {"dtype": "float32", "shape": (n_points, 3), "names": ["points", "xyz"]},
+        OBS_STATE_KEY: {
+            "dtype": "float32",
+            "shape": (STATE_DIM,),
+            "names": [f"{site}.{axis}" for site in STATE_SITES for axis in "xyz"],
+        },
+        OBS_IMAGE_KEY: {
+            "dtype": "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channels"],
+        },
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["dx", "dy", "dz", "gripper"]},
+    }
+
+
+def run_expert_episode(env: MetaWorldPointCloudEnv, expert: object, seed: int, max_steps: int) -> Episode:
+    """Roll the scripted expert out for ``max_steps`` steps from ``reset(seed=seed)``.
+
+    The env must not terminate on success (DP3 keeps the whole episode). Frame ``t`` holds the
+    observation before step ``t`` and the action taken there.
+    """
+    obs, _ = env.reset(seed=seed)
+    frames: list[dict[str, np.ndarray]] = []
+    success_steps = 0
+    for _ in range(max_steps):
+        action = np.clip(expert.get_action(env.expert_observation), -1.0, 1.0).astype(np.float32)
+        frames.append(
+            {
+                OBS_POINTCLOUD: obs["pointcloud"],
+                OBS_STATE_KEY: obs["agent_pos"],
+                OBS_IMAGE_KEY: obs["pixels"],
+                "action": action,
+            }
+        )
+        obs, _, terminated, truncated, info = env.step(action)
+        success_steps = int(info["success_steps"])
+        if terminated or truncated:
+            break
+    return Episode(seed=seed, frames=frames, success_steps=success_steps)
+
+
+def _make_env(config: CollectConfig) -> MetaWorldPointCloudEnv:
+    return MetaWorldPointCloudEnv(
+        config.task,
+        n_points=config.n_points,
+        image_size=config.image_size,
+        episode_length=config.max_steps,
+        use_pixels=True,
+        terminate_on_success=False,
+    )
+
+
+def _check_target(root: Path, overwrite: bool) -> None:
+    if root.exists() and not overwrite:
+        raise FileExistsError(
+            f"{root} already exists; choose another --root or pass --overwrite to replace it "
+            "(old and new episodes are never mixed)"
+        )
+    if root.exists() and not root.is_dir():
+        raise FileExistsError(f"{root} exists and is not a directory")
+
+
+def collect(config: CollectConfig) -> CollectResult:
+    """Collect ``config.episodes`` successful expert episodes into a LeRobotDataset at ``config.root``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    root = Path(config.root).expanduser().resolve()
+    _check_target(root, config.overwrite)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
+    staging = work / root.name
+    task = get_task(config.task).name
+    env = _make_env(config)
+    dataset = None
+    kept: list[Episode] = []
+    failed: list[int] = []
+    simulated = 0
+    start = time.perf_counter()
+    try:
+        dataset = LeRobotDataset.create(
+            repo_id=config.repo_id,
+            fps=CONTROL_FPS,
+            features=dataset_features(config.n_points, config.image_size),
+            root=staging,
+            robot_type="sawyer",
+            use_videos=False,
+            image_writer_threads=config.image_writer_threads,
+        )
+        expert = env.make_expert()
+        seed = config.seed_start
+        with (
+            warnings.catch_warnings(),
+            tqdm(total=config.episodes, desc=f"{task} demos", unit="ep", disable=not config.progress) as bar,
+        ):
+            # MetaWorld's experts warn on every rollout that their gains saturate the action clip.
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+            while len(kept) < config.episodes:
+                episode = run_expert_episode(env, expert, seed, config.max_steps)
+                simulated += len(episode.frames)
+                if episode.success_steps >= config.min_success_steps and len(episode.frames) >= 2:
+                    for frame in episode.frames:
+                        dataset.add_frame({**frame, "task": task})
+                    dataset.save_episode()
+                    kept.append(episode)
+                    bar.update(1)
+                else:
+                    failed.append(seed)
+                    logger.info(
+                        "%s: seed %d rejected (succeeded on %d of %d steps, need %d)",
+                        task,
+                        seed,
+                        episode.success_steps,
+                        len(episode.frames),
+                        config.min_success_steps,
+                    )
+                    if len(failed) > config.max_retries:
+                        raise CollectionError(
+                            f"the scripted expert for {task} failed {len(failed)} episodes "
+                            f"(seeds {failed}; needs success on >= {config.min_success_steps} of "
+                            f"{config.max_steps} steps) and kept only {len(kept)} of {config.episodes}; "
+                            "raise --max-retries or --max-steps, or pick another task"
+                        )
+                bar.set_postfix(rejected=len(failed))
+                seed += 1
+        dataset.finalize()
+        seconds = time.perf_counter() - start
+        result = CollectResult(
+            root=root,
+            task=task,
+            episodes=len(kept),
+            frames=sum(len(e.frames) for e in kept),
+            seeds=[e.seed for e in kept],
+            failed_seeds=failed,
+            seconds=seconds,
+            simulated_frames=simulated,
+            success_steps=[e.success_steps for e in kept],
+        )
+        info = {
+            "task": task,
+            "repo_id": config.repo_id,
+            "episode_seeds": result.seeds,
+            "rejected_seeds": failed,
+            "success_steps": result.success_steps,
+            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+            "fps": CONTROL_FPS,
+            "frames": result.frames,
+            "seconds": round(seconds, 2),
+        }
+        (staging / COLLECTION_INFO_FILE).write_text(json.dumps(info, indent=2) + "\n")
+        _move_into_place(staging, root)
+        return result
+    finally:
+        env.close()
+        if dataset is not None:
+            # Flush the writer's buffers now: left to the garbage collector, they would write the
+            # buffered episode metadata into the staging directory after it has been removed.
+            with contextlib.suppress(Exception):
+                dataset.finalize()
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _move_into_place(staging: Path, root: Path) -> None:
+    """Rename the finished dataset to ``root``, replacing an old one only now (``--overwrite``)."""
+    old = None
+    if root.exists():
+        old = root.with_name(f".{root.name}.old-{os.getpid()}")
+        root.rename(old)
+    staging.rename(root)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lerobot-pocketdp3-collect",
+        description="Collect MetaWorld v3 scripted-expert demos with point clouds as a LeRobotDataset.",
+    )
+    p.add_argument("--task", required=True, help="MetaWorld v3 task, e.g. assembly-v3")
+    p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep (default 10)")
+    p.add_argument("--root", type=Path, required=True, help="dataset directory to create")
+    p.add_argument("--repo-id", required=True, help="dataset repo id, e.g. local/mw-assembly")
+    p.add_argument("--seed-start", type=int, default=0, help="first reset seed (default 0)")
+    p.add_argument("--max-retries", type=int, default=20, help="failed expert episodes tolerated in all (default 20)")
+    p.add_argument("--max-steps", type=int, default=200, help="episode length in steps (default 200)")
+    p.add_argument(
+        "--min-success-steps",
+        type=int,
+        default=5,
+        help="keep an episode only if it succeeded on at least this many steps (default 5)",
+    )
+    p.add_argument("--n-points", type=int, default=512, help="points per cloud (default 512)")
+    p.add_argument("--image-size", type=int, default=128, help="camera image side in pixels (default 128)")
+    p.add_argument("--overwrite", action="store_true", help="replace --root if it exists")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point ``lerobot-pocketdp3-collect``."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        config = CollectConfig(
+            task=args.task,
+            root=args.root,
+            repo_id=args.repo_id,
+            episodes=args.episodes,
+            seed_start=args.seed_start,
+            max_retries=args.max_retries,
+            max_steps=args.max_steps,
+            min_success_steps=args.min_success_steps,
+            n_points=args.n_points,
+            image_size=args.image_size,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+        )
+        result = collect(config)
+    except (ValueError, FileExistsError, CollectionError) as err:
+        print(f"lerobot-pocketdp3-collect: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("lerobot-pocketdp3-collect: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    print(
+        f"{result.task}: {result.episodes} episodes, {result.frames} frames in {result.seconds:.1f} s "
+        f"({result.frames_per_second:.1f} frames/s; {len(result.failed_seeds)} rejected: "
+        f"{result.failed_seeds}) -> {result.root}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
