@@ -349,6 +349,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``lerobot-pocketdp3-collect``."""
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    import datasets
+
+    datasets.disable_progress_bars()  # one "Map" bar per saved episode would bury ours
     try:
         config = CollectConfig(
             task=args.task,
