@@ -44,3 +44,11 @@ def write_synthetic_dataset(root: Path, repo_id: str = "local/synthetic", n_epis
         ds.save_episode()
     ds.finalize()
     return ds
+
+
+def assert_fast_reader_in_worker(worker_id: int) -> None:
+    """DataLoader worker_init_fn. Lives here, in a module that does not import lerobot_pocketdp3, so that
+    only the dataset's own pickle can have brought the fast reader into a spawned worker."""
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    assert getattr(DatasetReader._query_hf_dataset, "_pocketdp3_fast", False), "fast reader not in worker"

@@ -6,7 +6,7 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_pocketdp3 import fast_loading
-from synthetic import write_synthetic_dataset
+from synthetic import assert_fast_reader_in_worker, write_synthetic_dataset
 
 DELTAS = {"observation.pointcloud": [-0.1, 0.0], "observation.state": [-0.1, 0.0],
           "action": [i / 10 for i in range(-1, 15)]}
@@ -52,3 +52,12 @@ def test_switch_off_with_environment_variable(monkeypatch):
     finally:
         monkeypatch.delenv("POCKETDP3_FAST_LOADER")
         assert fast_loading.install()
+
+
+def test_fast_reader_reaches_spawned_dataloader_workers(root):
+    """lerobot-train spawns its DataLoader workers; the dataset's pickle carries the fast reader along."""
+    ds = LeRobotDataset("local/synthetic", root=root, delta_timestamps=DELTAS)
+    loader = torch.utils.data.DataLoader(ds, batch_size=4, num_workers=1, multiprocessing_context="spawn",
+                                         worker_init_fn=assert_fast_reader_in_worker)
+    batch = next(iter(loader))
+    assert batch["observation.pointcloud"].shape == (4, 2, 32, 3)

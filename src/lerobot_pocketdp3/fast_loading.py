@@ -62,6 +62,19 @@ def _cache_for(reader, keys) -> dict[str, np.ndarray]:
     return arrays
 
 
+class _FastReaderMarker:
+    """Set on every DatasetReader. LeRobot's DataLoader workers are spawned (not forked) and unpickle the
+    dataset; unpickling this marker imports this module and installs the fast reader there too."""
+
+    def __reduce__(self):
+        return (_marker_after_install, ())
+
+
+def _marker_after_install() -> _FastReaderMarker:
+    install()
+    return _FastReaderMarker()
+
+
 def install() -> bool:
     """Patches LeRobot's DatasetReader; returns False (and changes nothing) where that is not possible."""
     if os.environ.get("POCKETDP3_FAST_LOADER", "1") == "0":
@@ -89,9 +102,17 @@ def install() -> bool:
                 result[key] = torch.from_numpy(arrays[key][idx])
         return result
 
+    original_init = DatasetReader.__init__
+
+    def __init__(self, *args, **kwargs):
+        original_init(self, *args, **kwargs)
+        self._pocketdp3_marker = _FastReaderMarker()
+
     _query_hf_dataset._pocketdp3_fast = True
     _query_hf_dataset.__wrapped__ = original
+    __init__.__wrapped__ = original_init
     DatasetReader._query_hf_dataset = _query_hf_dataset
+    DatasetReader.__init__ = __init__
     logger.debug("PocketDP3 fast numeric reader installed on LeRobot's DatasetReader")
     return True
 
@@ -102,3 +123,4 @@ def uninstall() -> None:
     current = DatasetReader._query_hf_dataset
     if getattr(current, "_pocketdp3_fast", False):
         DatasetReader._query_hf_dataset = current.__wrapped__
+        DatasetReader.__init__ = DatasetReader.__init__.__wrapped__

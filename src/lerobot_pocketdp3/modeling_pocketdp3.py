@@ -377,7 +377,8 @@ class PocketDP3Policy(PreTrainedPolicy):
         actions = model.sample(cond, self.noise_scheduler, self.config.num_inference_steps,
                                noise=noise, generator=generator)
         start = self.config.n_obs_steps - 1
-        return actions[:, start : start + self.config.n_action_steps]
+        # float32 out even under autocast (lerobot-eval with use_amp): envs take numpy float actions.
+        return actions[:, start : start + self.config.n_action_steps].float()
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None,

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Creates a Python 3.12 virtual environment with this package installed (editable, with test extras).
+# Usage: tools/bootstrap_venv.sh [VENV_DIR]   (default .venv). Safe to rerun: does nothing when up to date.
+set -euo pipefail
+venv="${1:-.venv}"
+here="$(cd "$(dirname "$0")/.." && pwd)"
+stamp="$venv/.pocketdp3-installed"
+
+if [ -f "$stamp" ] && [ "$stamp" -nt "$here/pyproject.toml" ]; then
+  exit 0
+fi
+
+find_python312() {
+  local candidates=(python3.12 "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python3.12 /usr/bin/python3.12 /usr/local/bin/python3.12)
+  for p in "${candidates[@]}"; do
+    if command -v "$p" >/dev/null 2>&1 && "$p" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null; then
+      echo "$p"; return 0
+    fi
+  done
+  return 1
+}
+
+if [ ! -x "$venv/bin/python" ]; then
+  py="$(find_python312)" || { echo "error: lerobot 0.6.1 needs Python 3.12; no python3.12 found (install it, or set PATH)" >&2; exit 1; }
+  echo "Creating $venv with $py"
+  "$py" -m venv "$venv"
+fi
+echo "Installing lerobot_policy_pocketdp3 and its dependencies into $venv (first time: a few minutes, several GB)"
+"$venv/bin/python" -m pip install -q --upgrade pip
+"$venv/bin/python" -m pip install -q -e "$here[test]"
+touch "$stamp"
