@@ -110,7 +110,10 @@ def machine_markdown(info: dict[str, Any]) -> str:
     if "gpu" in info:
         parts.append(f"GPU {info['gpu']}")
     if "load_avg_1min_at_start" in info:
-        parts.append(f"1-min load average at start {info['load_avg_1min_at_start']}")
+        load = f"1-min load average {info['load_avg_1min_at_start']} at start"
+        if "load_avg_1min_at_end" in info:
+            load += f", {info['load_avg_1min_at_end']} at end"
+        parts.append(load + " (the machine is shared)")
     return "Machine: " + ", ".join(parts) + f"; measured {info['date_utc']} UTC, commit {info['git_commit']}."
 
 
@@ -171,11 +174,18 @@ def write_results(args: argparse.Namespace, name: str, title: str, body_md: str,
     tag = args.tag or args.device
     args.out.mkdir(parents=True, exist_ok=True)
     md_path, json_path = args.out / f"{name}_{tag}.md", args.out / f"{name}_{tag}.json"
+    def value(v):
+        return " ".join(str(x) for x in v) if isinstance(v, list | tuple) else str(v)
+
     cmd = "python -m benchmarks." + name + "".join(
-        f" --{k.replace('_', '-')}" + ("" if v is True else f" {v}")
+        f" --{k.replace('_', '-')}" + ("" if v is True else f" {value(v)}")
         for k, v in sorted(vars(args).items())
         if k not in ("out",) and v not in (False, None, "")
     )
+    try:
+        machine = {**machine, "load_avg_1min_at_end": round(os.getloadavg()[0], 2)}
+    except OSError:
+        pass
     text = f"## {title}\n\n{machine_markdown(machine)}\n\nCommand: `{cmd}`\n\n{body_md}\n"
     md_path.write_text(text)
     json_path.write_text(json.dumps({"benchmark": name, "command": cmd, "machine": machine, **data},
