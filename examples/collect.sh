@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Step 1: collect scripted-expert demos of one MetaWorld v3 task as a LeRobotDataset with point clouds.
+# Usage: TASK=assembly-v3 EPISODES=10 DATA=outputs/data/assembly-v3 examples/collect.sh
+set -euo pipefail
+TASK="${TASK:-button-press-topdown-v3}"
+EPISODES="${EPISODES:-10}"
+DATA="${DATA:-outputs/data/$TASK}"
+REPO_ID="${REPO_ID:-local/mw-$TASK}"
+
+if [ -f "$DATA/meta/info.json" ] && [ "${OVERWRITE:-0}" != "1" ]; then
+  echo "dataset already at $DATA (OVERWRITE=1 to collect again)"
+  exit 0
+fi
+lerobot-pocketdp3-collect --task "$TASK" --episodes "$EPISODES" --root "$DATA" --repo-id "$REPO_ID" \
+  ${OVERWRITE:+--overwrite} ${COLLECT_ARGS:-}

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The main job: 10 expert demos -> PocketDP3-tiny with lerobot-train -> lerobot-eval over 20 seeded episodes,
+# on the CPU, with local data only. Run through `make demo` (which creates the environment first).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 WANDB_MODE=disabled PYTHONWARNINGS="${PYTHONWARNINGS:-ignore}"
+export TASK="${TASK:-button-press-topdown-v3}"
+OUT="${OUT:-outputs/demo}"
+export DATA="$OUT/data/$TASK" RUN="$OUT/train" EVAL_OUT="$OUT/eval"
+export STEPS="${STEPS:-1000}" BATCH="${BATCH:-128}" EVAL_FREQ="${EVAL_FREQ:-250}"
+start=$(date +%s)
+
+# LeRobot prints a long torchcodec/FFmpeg warning at import on machines without FFmpeg; it is harmless here
+# (no videos are decoded), so the demo's console drops it. Full logs stay in $OUT/*.log.
+quiet() { grep -v -E "torchcodec|libtorchcodec|FFmpeg|ffmpeg|libav|ctypes|_dlopen|load_library|OSError|^\s*\^+\s*$|^Traceback|^  File |^\s*$|direct cause|raise OSError|version [0-9]+:|full-shared|runtime dependency|compatibility|is not compatible|for each of those|Errors for versions|version is relevant|torch.ops.load|self._handle|Likely causes|\[start of|\[end of|The following exceptions|table:" || true; }
+
+mkdir -p "$OUT"
+echo "== 1/3 collect 10 expert demos of $TASK"
+examples/collect.sh 2>&1 | tee "$OUT/collect.log" | quiet
+t_collect=$(date +%s)
+echo "== 2/3 train PocketDP3-tiny for $STEPS steps (batch $BATCH, bf16 autocast), evaluating every $EVAL_FREQ steps"
+rm -rf "$RUN"
+examples/train.sh 2>&1 | quiet | grep -E "step:|Eval policy|Suite overall|End of training|Error|error" || true
+[ -f "$RUN/checkpoints/last/pretrained_model/model.safetensors" ] || { echo "training failed: see $RUN.log" >&2; exit 1; }
+t_train=$(date +%s)
+echo "== 3/3 evaluate the final EMA weights with lerobot-eval (20 episodes, seeds 1000-1019)"
+CKPT="$RUN/checkpoints/last/pretrained_model" examples/evaluate.sh > "$OUT/eval.log" 2>&1 || { tail -20 "$OUT/eval.log"; exit 1; }
+t_eval=$(date +%s)
+
+python examples/summary.py --out "$OUT" --task "$TASK" \
+  --seconds "collect=$((t_collect - start)),train=$((t_train - t_collect)),eval=$((t_eval - t_train)),total=$((t_eval - start))"

@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Step 3: evaluate a checkpoint (its EMA weights) with the stock lerobot-eval on the point-cloud env.
+# Usage: TASK=assembly-v3 CKPT=outputs/runs/assembly/checkpoints/last/pretrained_model EVAL_OUT=outputs/eval examples/evaluate.sh
+set -euo pipefail
+TASK="${TASK:-button-press-topdown-v3}"
+CKPT="${CKPT:-outputs/runs/$TASK/checkpoints/last/pretrained_model}"
+EVAL_OUT="${EVAL_OUT:-outputs/eval/$TASK}"
+EPISODES="${EPISODES:-20}"
+SEED="${SEED:-1000}"
+
+rm -rf "$EVAL_OUT"
+lerobot-eval --policy.path="$CKPT" --policy.device=cpu \
+  --env.type=metaworld_pointcloud --env.task="$TASK" \
+  --eval.n_episodes="$EPISODES" --eval.batch_size="$EPISODES" --seed="$SEED" \
+  --output_dir="$EVAL_OUT" ${EVAL_ARGS:-}

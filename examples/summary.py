@@ -1,0 +1,93 @@
+"""Prints the demo's summary and draws its pictures: success, SR5, parameters, latency, where things are."""
+
+import argparse
+import json
+import logging
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_pre_post_processors
+
+from lerobot_pocketdp3.metrics import parse_train_log, plot_success, read_eval_info, sr5
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters
+from lerobot_pocketdp3.viz import load_frame, render_frame
+
+
+def chunk_latency_ms(policy: PocketDP3Policy, ckpt: Path, dataset: LeRobotDataset, calls: int = 50) -> float:
+    """Median milliseconds for one action chunk at batch 1 (preprocess + 2-step sampling + postprocess)."""
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    frame = dataset[0]
+    obs = {k: frame[k] for k in ("observation.pointcloud", "observation.state")}
+    times = []
+    for i in range(calls + 10):
+        policy.reset()
+        t = time.perf_counter()
+        post(policy.select_action(pre(dict(obs))))
+        if i >= 10:
+            times.append((time.perf_counter() - t) * 1000)
+    return statistics.median(times)
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.WARNING)
+    p = argparse.ArgumentParser()
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--task", required=True)
+    p.add_argument("--seconds", default="", help="stage=seconds,... measured by the caller")
+    args = p.parse_args()
+    out = args.out
+    ckpt = out / "train" / "checkpoints" / "last" / "pretrained_model"
+    data = out / "data" / args.task
+    seconds = dict(kv.split("=") for kv in args.seconds.split(",") if kv)
+
+    final = read_eval_info(out / "eval" / "eval_info.json")
+    points = parse_train_log(Path(f"{out / 'train'}.log"))
+    policy = PocketDP3Policy.from_pretrained(ckpt)
+    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    dataset = LeRobotDataset(f"local/mw-{args.task}", root=data)
+    latency = chunk_latency_ms(policy, ckpt, dataset)
+    curve = plot_success(points, out / "success_curve.png", f"PocketDP3-tiny on {args.task}") if points else None
+    points_xyz, image, title = load_frame(data, f"local/mw-{args.task}", 100)
+    cloud = render_frame(points_xyz, image, out / "pointcloud.png", title)
+
+    summary = {
+        "task": args.task,
+        "success_rate": final.success,
+        "eval_episodes": final.n_episodes,
+        "sr5_during_training": sr5(points) if points else None,
+        "training_curve": [(pt.step, pt.success, pt.train_minutes) for pt in points],
+        "parameters": count_parameters(policy),
+        "ms_per_action_chunk": latency,
+        "torch_threads": torch.get_num_threads(),
+        "seconds": {k: int(v) for k, v in seconds.items()},
+        "checkpoint": str(ckpt),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+
+    print()
+    print("=" * 72)
+    print(f"PocketDP3-tiny on MetaWorld {args.task}  (10 demos, CPU)")
+    print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes")
+    if points:
+        curve_txt = ", ".join(f"{pt.step}: {pt.success:.0f}%" for pt in points)
+        print(f"  during training ({points[0].n_episodes} episodes each): {curve_txt}; SR5 {sr5(points):.0f}%")
+    print(f"  parameters: {count_parameters(policy):,} ({count_parameters(policy) / 1e6:.2f}M)")
+    print(f"  latency: {latency:.1f} ms per action chunk of {policy.config.n_action_steps} actions "
+          f"(batch 1, {policy.config.num_inference_steps} DDIM steps, {torch.get_num_threads()} threads)")
+    if seconds:
+        print("  wall time: " + ", ".join(f"{k} {int(v) / 60:.1f} min" for k, v in seconds.items()))
+    print(f"  checkpoint: {ckpt}")
+    print(f"  pictures: {cloud}" + (f", {curve}" if curve else ""))
+    print("  evaluate again:")
+    print(f"    lerobot-eval --policy.path={ckpt} --env.type=metaworld_pointcloud --env.task={args.task} "
+          "--eval.n_episodes=20 --eval.batch_size=20 --output_dir=outputs/eval_again")
+    print("  push to the Hub (needs `hf auth login`):")
+    print(f"    hf upload <user>/pocketdp3-{args.task} {ckpt}")
+    print("=" * 72)
+
+
+if __name__ == "__main__":
+    main()

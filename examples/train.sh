@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Step 2: train PocketDP3 with the stock lerobot-train, evaluating on the point-cloud env every EVAL_FREQ steps.
+# Usage: TASK=assembly-v3 DATA=outputs/data/assembly-v3 RUN=outputs/runs/assembly STEPS=1500 examples/train.sh
+# The log (needed by lerobot-pocketdp3-report for SR5 and the curve) goes to $RUN.log.
+set -euo pipefail
+TASK="${TASK:-button-press-topdown-v3}"
+DATA="${DATA:-outputs/data/$TASK}"
+REPO_ID="${REPO_ID:-local/mw-$TASK}"
+RUN="${RUN:-outputs/runs/$TASK}"
+VARIANT="${VARIANT:-tiny}"
+STEPS="${STEPS:-1000}"
+BATCH="${BATCH:-128}"
+EVAL_FREQ="${EVAL_FREQ:-250}"
+EVAL_EPISODES="${EVAL_EPISODES:-20}"
+WORKERS="${WORKERS:-1}"
+AMP="${AMP:-true}"          # bf16 autocast on CPU (about 1.5x faster training here)
+SEED="${SEED:-0}"
+
+mkdir -p "$(dirname "$RUN")"
+set -o pipefail
+lerobot-train \
+  --policy.type=pocketdp3 --policy.variant="$VARIANT" --policy.device=cpu --policy.use_amp="$AMP" \
+  --policy.push_to_hub=false \
+  --dataset.repo_id="$REPO_ID" --dataset.root="$DATA" \
+  --env.type=metaworld_pointcloud --env.task="$TASK" \
+  --env_eval_freq="$EVAL_FREQ" --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size="$EVAL_EPISODES" \
+  --steps="$STEPS" --batch_size="$BATCH" --save_freq="$STEPS" --log_freq=50 \
+  --num_workers="$WORKERS" --seed="$SEED" --output_dir="$RUN" --wandb.enable=false ${TRAIN_ARGS:-} \
+  2>&1 | tee "$RUN.log"
