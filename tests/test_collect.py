@@ -62,6 +62,21 @@ def test_collection_reloads_with_per_xyz_stats(dataset_dir):
     assert leftovers(dataset_dir.parent) == []  # no staging directory left behind
 
 
+def test_collection_without_images(tmp_path, monkeypatch):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    root = tmp_path / "ds"
+    code = main(
+        ["--task", TASK, "--episodes", "1", "--max-steps", str(STEPS), "--root", str(root)]
+        + ["--repo-id", "local/noimg", "--no-image", "--no-progress", "--seed-start", "5"]
+    )
+    assert code == 0
+    ds = LeRobotDataset("local/noimg", root=root)
+    assert "observation.image" not in ds.features and len(ds) == STEPS
+    assert json.loads((root / COLLECTION_INFO_FILE).read_text())["episode_seeds"] == [5]
+
+
 def test_existing_target_is_refused(tmp_path, capsys):
     root = tmp_path / "ds"
     root.mkdir()

@@ -13,7 +13,8 @@ action space as the env applies it):
 
 * ``observation.pointcloud``: float32 (512, 3), world-frame xyz;
 * ``observation.state``: float32 (9,), end-effector and finger-site positions;
-* ``observation.image``: image (128, 128, 3), RGB from the depth camera;
+* ``observation.image``: image (128, 128, 3), RGB from the depth camera (left out with ``--no-image``,
+  which halves the rendering work);
 * ``action``: float32 (4,);
 * the task string is the task name (``assembly-v3``).
 
@@ -93,6 +94,8 @@ class CollectConfig:
     """Keep an episode only if it succeeded on at least this many steps (DP3: 5)."""
     n_points: int = 512
     image_size: int = 128
+    include_image: bool = True
+    """Record ``observation.image``; without it collection runs about twice as fast (depth only)."""
     overwrite: bool = False
     image_writer_threads: int = 1
     progress: bool = True
@@ -144,9 +147,9 @@ class CollectResult:
         return self.frames / self.seconds if self.seconds > 0 else float("nan")
 
 
-def dataset_features(n_points: int = 512, image_size: int = 128) -> dict[str, dict]:
+def dataset_features(n_points: int = 512, image_size: int = 128, include_image: bool = True) -> dict[str, dict]:
     """The LeRobotDataset feature spec of a collection."""
-    return {
+    features = {
         OBS_POINTCLOUD: {"dtype": "float32", "shape": (n_points, 3), "names": ["points", "xyz"]},
         OBS_STATE_KEY: {
             "dtype": "float32",
@@ -160,6 +163,9 @@ def dataset_features(n_points: int = 512, image_size: int = 128) -> dict[str, di
         },
         "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["dx", "dy", "dz", "gripper"]},
     }
+    if not include_image:
+        del features[OBS_IMAGE_KEY]
+    return features
 
 
 def run_expert_episode(env: MetaWorldPointCloudEnv, expert: object, seed: int, max_steps: int) -> Episode:
@@ -173,14 +179,10 @@ def run_expert_episode(env: MetaWorldPointCloudEnv, expert: object, seed: int, m
     success_steps = 0
     for _ in range(max_steps):
         action = np.clip(expert.get_action(env.expert_observation), -1.0, 1.0).astype(np.float32)
-        frames.append(
-            {
-                OBS_POINTCLOUD: obs["pointcloud"],
-                OBS_STATE_KEY: obs["agent_pos"],
-                OBS_IMAGE_KEY: obs["pixels"],
-                "action": action,
-            }
-        )
+        frame = {OBS_POINTCLOUD: obs["pointcloud"], OBS_STATE_KEY: obs["agent_pos"], "action": action}
+        if "pixels" in obs:
+            frame[OBS_IMAGE_KEY] = obs["pixels"]
+        frames.append(frame)
         obs, _, terminated, truncated, info = env.step(action)
         success_steps = int(info["success_steps"])
         if terminated or truncated:
@@ -194,7 +196,7 @@ def _make_env(config: CollectConfig) -> MetaWorldPointCloudEnv:
         n_points=config.n_points,
         image_size=config.image_size,
         episode_length=config.max_steps,
-        use_pixels=True,
+        use_pixels=config.include_image,
         terminate_on_success=False,
     )
 
@@ -230,7 +232,7 @@ def collect(config: CollectConfig) -> CollectResult:
         dataset = LeRobotDataset.create(
             repo_id=config.repo_id,
             fps=CONTROL_FPS,
-            features=dataset_features(config.n_points, config.image_size),
+            features=dataset_features(config.n_points, config.image_size, config.include_image),
             root=staging,
             robot_type="sawyer",
             use_videos=False,
@@ -340,6 +342,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--n-points", type=int, default=512, help="points per cloud (default 512)")
     p.add_argument("--image-size", type=int, default=128, help="camera image side in pixels (default 128)")
+    p.add_argument(
+        "--no-image", action="store_true", help="do not record observation.image (point cloud and state only)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace --root if it exists")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -364,6 +369,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             min_success_steps=args.min_success_steps,
             n_points=args.n_points,
             image_size=args.image_size,
+            include_image=not args.no_image,
             overwrite=args.overwrite,
             progress=not args.no_progress,
         )
