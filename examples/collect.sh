@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
 # Step 1: collect scripted-expert demos of one MetaWorld v3 task as a LeRobotDataset with point clouds.
+# PocketDP3 needs no camera image, so by default none is stored (COLLECT_ARGS="" keeps it, e.g. to
+# train LeRobot's diffusion policy on the same data).
 # Usage: TASK=assembly-v3 EPISODES=10 DATA=outputs/data/assembly-v3 examples/collect.sh
 set -euo pipefail
 TASK="${TASK:-button-press-topdown-v3}"
@@ -12,4 +14,4 @@ if [ -f "$DATA/meta/info.json" ] && [ "${OVERWRITE:-0}" != "1" ]; then
   exit 0
 fi
 lerobot-pocketdp3-collect --task "$TASK" --episodes "$EPISODES" --root "$DATA" --repo-id "$REPO_ID" \
-  ${OVERWRITE:+--overwrite} ${COLLECT_ARGS:-}
+  ${OVERWRITE:+--overwrite} ${COLLECT_ARGS:---no-image}

@@ -12,9 +12,4 @@ from . import fast_loading
 
 fast_loading.install()  # numeric dataset windows from numpy instead of python lists; POCKETDP3_FAST_LOADER=0 skips
 
-try:  # the env config registers `metaworld_pointcloud`; it imports no simulator at module level
-    from .envs import metaworld as _metaworld_env  # noqa: F401
-except ImportError as err:  # pragma: no cover - the env module is optional for the policy itself
-    import logging
-
-    logging.getLogger(__name__).debug("metaworld_pointcloud env not registered: %s", err)
+from .envs import metaworld as _metaworld_env  # noqa: E402,F401  registers the `metaworld_pointcloud` env
