@@ -35,8 +35,9 @@ import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.envs.configs import EnvConfig  # noqa: E402
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR  # noqa: E402
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
 
+from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task  # noqa: E402
 from lerobot_pocketdp3.pointcloud import (  # noqa: E402
     DEFAULT_MIN_POINTS,
@@ -67,7 +68,6 @@ STATE_SITES = ("endEffector", "rightEndEffector", "leftEndEffector")
 STATE_DIM = 3 * len(STATE_SITES)
 CONTROL_FPS = 80
 """MetaWorld's control rate: 5 MuJoCo steps of 2.5 ms per env step."""
-OBS_POINTCLOUD = f"{OBS_STR}.pointcloud"
 
 _FAST_RENDER_OFF_FLAGS = ("mjRND_SHADOW", "mjRND_REFLECTION")
 
