@@ -1,0 +1,178 @@
+"""Success side by side: PocketDP3-tiny, PocketDP3-base and LeRobot's diffusion policy on the same data.
+
+For each task: one 10-demo dataset with point clouds *and* images (so both kinds of policy train on the same
+episodes), then for each policy, seed and budget the stock `lerobot-train`, then the stock `lerobot-eval` on
+`metaworld_pointcloud` with the same seeds. Two kinds of budget:
+
+* `steps:N`   the same number of optimizer steps for every policy;
+* `minutes:M` the same wall-clock training minutes on this machine: a 30-step calibration run measures each
+  policy's seconds per step (data + update), and the step count is set to fit M minutes.
+
+The paper's protocol (3 seeds, 3000 epochs, SR5 from evaluations during training) is
+`--seeds 0,1,2 --budget steps:<3000 epochs in steps> --eval-freq <K>`; the run writes SR5 when `--eval-freq`
+is set. Results: benchmarks/results/success_<tag>.md and .json, and a PNG of success against parameters.
+
+Policies (`--policies`):
+  tiny, base          PocketDP3 variants, bf16 autocast, 2 DDIM steps
+  diffusion           LeRobot DiffusionPolicy, its defaults (ResNet-18 from scratch, down_dims 512/1024/2048),
+                      MetaWorld horizon 16 / 2 obs / 8 actions, evaluated with 10 DDIM steps
+  diffusion-small     the same with down_dims 64/128/256 (a clearly labelled smaller configuration for CPUs)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from benchmarks._common import base_parser, machine_info, md_table, write_results
+
+ROOT = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
+
+POLICY_ARGS: dict[str, list[str]] = {
+    "tiny": ["--policy.type=pocketdp3", "--policy.variant=tiny", "--policy.use_amp=true"],
+    "base": ["--policy.type=pocketdp3", "--policy.variant=base", "--policy.use_amp=true"],
+    "diffusion": [
+        "--policy.type=diffusion", "--policy.pretrained_backbone_weights=null", "--policy.horizon=16",
+        "--policy.n_obs_steps=2", "--policy.n_action_steps=8", "--policy.drop_n_last_frames=7",
+        "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10", "--policy.use_amp=true",
+    ],
+}
+POLICY_ARGS["diffusion-small"] = [*POLICY_ARGS["diffusion"], "--policy.down_dims=[64,128,256]"]
+LABELS = {
+    "tiny": "PocketDP3-tiny (2 DDIM steps)",
+    "base": "PocketDP3-base (2 DDIM steps)",
+    "diffusion": "LeRobot DiffusionPolicy, defaults (10 DDIM steps)",
+    "diffusion-small": "LeRobot DiffusionPolicy, SMALLER: down_dims 64/128/256 (10 DDIM steps)",
+}
+_STEP_LINE = re.compile(r"step:(\d+) .*updt_s:([0-9.]+) data_s:([0-9.]+)")
+_PARAMS = re.compile(r"num_learnable_params=(\d+)")
+
+
+def _env() -> dict:
+    return {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": os.environ.get(
+        "MUJOCO_GL", "egl"), "PYTHONWARNINGS": "ignore"}
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as f:
+        code = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env(), cwd=ROOT).returncode
+    if code != 0:
+        tail = "\n".join(log.read_text(errors="replace").splitlines()[-15:])
+        raise RuntimeError(f"{cmd[0]} failed ({code}); log {log}:\n{tail}")
+
+
+def collect(task: str, work: Path) -> Path:
+    data = work / "data" / task
+    if not (data / "meta" / "info.json").exists():
+        _run([str(BIN / "lerobot-pocketdp3-collect"), "--task", task, "--episodes", "10", "--root", str(data),
+              "--repo-id", f"local/mw-{task}", "--no-progress"], work / "logs" / f"collect_{task}.log")
+    return data
+
+
+def train(policy: str, task: str, data: Path, steps: int, seed: int, batch: int, out: Path, log: Path,
+          eval_freq: int, eval_episodes: int) -> None:
+    cmd = [str(BIN / "lerobot-train"), *POLICY_ARGS[policy], "--policy.device=cpu", "--policy.push_to_hub=false",
+           f"--dataset.repo_id=local/mw-{task}", f"--dataset.root={data}", f"--steps={steps}",
+           f"--batch_size={batch}", f"--save_freq={steps}", "--log_freq=10", "--num_workers=1", f"--seed={seed}",
+           f"--output_dir={out}", "--wandb.enable=false"]
+    if eval_freq:
+        pixels = str(policy.startswith("diffusion")).lower()
+        cmd += ["--env.type=metaworld_pointcloud", f"--env.task={task}", f"--env.use_pixels={pixels}",
+                f"--env_eval_freq={eval_freq}",
+                f"--eval.n_episodes={eval_episodes}", f"--eval.batch_size={eval_episodes}"]
+    _run(cmd, log)
+
+
+def seconds_per_step(log: Path) -> float:
+    """Mean data + update seconds per step over the logged windows after the first one (warm-up)."""
+    rows = [(float(u), float(d)) for _, u, d in _STEP_LINE.findall(log.read_text(errors="replace"))]
+    rows = rows[1:] or rows
+    return sum(u + d for u, d in rows) / len(rows)
+
+
+def evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, log: Path, pixels: bool) -> dict:
+    """lerobot-eval; RGB is rendered only for policies that read images."""
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu",
+          "--env.type=metaworld_pointcloud", f"--env.task={task}", f"--env.use_pixels={str(pixels).lower()}",
+          f"--eval.n_episodes={episodes}",
+          f"--eval.batch_size={episodes}", f"--seed={seed}", f"--output_dir={out}"], log)
+    return json.loads((out / "eval_info.json").read_text())["overall"]
+
+
+def main() -> None:
+    p = base_parser(__doc__.splitlines()[0])
+    p.add_argument("--tasks", default="button-press-topdown-v3,assembly-v3,coffee-button-v3")
+    p.add_argument("--policies", default="tiny,base,diffusion-small")
+    p.add_argument("--seeds", default="0")
+    p.add_argument("--budget", action="append", default=None,
+                   help="steps:N or minutes:M (repeatable; default steps:1000 and minutes:8)")
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 1000...)")
+    p.add_argument("--eval-freq", type=int, default=0, help="also evaluate during training (for SR5)")
+    p.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_success")
+    args = p.parse_args()
+    budgets = args.budget or ["steps:1000", "minutes:8"]
+    tasks, policies = args.tasks.split(","), args.policies.split(",")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    unknown = [x for x in policies if x not in POLICY_ARGS]
+    if unknown:
+        p.error(f"unknown policies {unknown}; choose from {sorted(POLICY_ARGS)}")
+    machine = machine_info("cpu")
+    rows, records = [], []
+    for task in tasks:
+        data = collect(task, args.work)
+        for policy in policies:
+            calib = args.work / "runs" / task / policy / "calibration"
+            if not (calib / "train.log").exists():
+                train(policy, task, data, 30, 0, args.batch_size, calib / "run", calib / "train.log", 0, 0)
+            sps = seconds_per_step(calib / "train.log")
+            params = int(_PARAMS.search((calib / "train.log").read_text()).group(1))
+            for budget in budgets:
+                kind, value = budget.split(":")
+                steps = int(value) if kind == "steps" else max(int(float(value) * 60 / sps), 1)
+                for seed in seeds:
+                    name = f"{kind}{value}_seed{seed}"
+                    run = args.work / "runs" / task / policy / name
+                    t0 = time.time()
+                    train(policy, task, data, steps, seed, args.batch_size, run / "train", run / "train.log",
+                          args.eval_freq, args.episodes)
+                    train_min = (time.time() - t0) / 60
+                    ckpt = run / "train" / "checkpoints" / "last" / "pretrained_model"
+                    t1 = time.time()
+                    overall = evaluate(ckpt, task, args.episodes, 1000, run / "eval", run / "eval.log",
+                                       pixels=policy.startswith("diffusion"))
+                    record = {"task": task, "policy": policy, "label": LABELS[policy], "budget": budget,
+                              "seed": seed, "steps": steps, "seconds_per_step": sps, "params": params,
+                              "train_minutes": train_min, "eval_minutes": (time.time() - t1) / 60,
+                              "success": overall["pc_success"], "n_episodes": overall["n_episodes"]}
+                    if args.eval_freq:
+                        from lerobot_pocketdp3.metrics import parse_train_log, sr5
+
+                        points = parse_train_log(run / "train.log")
+                        record["sr5"] = sr5(points) if points else None
+                    records.append(record)
+                    rows.append([task, LABELS[policy], f"{params / 1e6:.2f}M", budget, seed, steps, f"{sps:.2f}",
+                                 f"{train_min:.1f}", f"{overall['pc_success']:.0f}% of {overall['n_episodes']}"]
+                                + ([f"{record['sr5']:.0f}%" if record.get("sr5") is not None else "-"]
+                                   if args.eval_freq else []))
+                    print(rows[-1], flush=True)
+    headers = ["task", "policy", "params", "budget", "seed", "steps", "s/step", "train min", "success (lerobot-eval)"]
+    headers += ["SR5"] if args.eval_freq else []
+    body = md_table(headers, rows) + (
+        "\n\nSuccess: lerobot-eval on metaworld_pointcloud, seeds 1000.., the final (EMA for PocketDP3) weights. "
+        "s/step: data + update seconds per step in a 30-step calibration run, which sets the step count of a "
+        "`minutes:` budget. Train minutes include lerobot-train's start-up and checkpointing."
+    )
+    write_results(args, "success", "Success side by side (lerobot-train + lerobot-eval)", body,
+                  {"records": records}, machine)
+
+
+if __name__ == "__main__":
+    main()
