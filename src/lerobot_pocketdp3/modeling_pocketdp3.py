@@ -49,7 +49,10 @@ class PointCloudEncoder(nn.Module):
 
     def forward(self, points: Tensor) -> Tensor:
         features = self.point_mlp(points)  # (B, N, hidden_dims[-1])
-        return self.projection(features.amax(dim=-2))  # (B, out_dim)
+        # torch.max, as the official code: its backward sends each channel's gradient to one arg-max point
+        # through the saved indices, about 1.2x faster per training step here than amax's tie-spreading
+        # backward (benchmarks/encoder_speedups.py); ties only occur at ReLU's zeros, where both give 0.
+        return self.projection(torch.max(features, dim=-2).values)  # (B, out_dim)
 
 
 class StateEncoder(nn.Module):
