@@ -8,13 +8,16 @@ state (9,), action (4,); ``--with-image`` adds a (128, 128, 3) image as the coll
 batch 128, at ``num_workers`` 0 and 2. Each batch is (B, 2, 512, 3) + (B, 2, 9) + (B, 16, 4).
 
 Compared in the same run with (a) the PocketDP3-tiny training step alone on a ready batch and (b) the
-whole loop: load a batch, run the real preprocessor (normalisation), one training step.
+whole loop: load a batch, run the real preprocessor (normalisation), one training step. Both with LeRobot
+0.6.1's own dataset reader and with ``lerobot_pocketdp3.fast_loading`` (installed when the package is
+imported), which serves numeric columns from numpy instead of python lists.
 
     python -m benchmarks.dataloading [--device cuda] [--quick] [--with-image] [--root DIR --repo-id ID]
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import statistics
 import sys
@@ -102,6 +105,21 @@ def make_loader(ds, config, batch_size: int, num_workers: int, device):
                                        persistent_workers=num_workers > 0)
 
 
+def use_reader(kind: str) -> None:
+    """'lerobot': LeRobot 0.6.1's own DatasetReader; 'fast': lerobot_pocketdp3.fast_loading's numeric reader.
+
+    The environment variable reaches the DataLoader workers, which install the fast reader on their own.
+    """
+    from lerobot_pocketdp3 import fast_loading
+
+    if kind == "lerobot":
+        os.environ["POCKETDP3_FAST_LOADER"] = "0"
+        fast_loading.uninstall()
+    else:
+        os.environ["POCKETDP3_FAST_LOADER"] = "1"
+        fast_loading.install()
+
+
 def cycle(loader):
     while True:
         yield from loader
@@ -176,6 +194,7 @@ def main() -> None:
         ready = pre({k: v for k, v in next(iter(make_loader(ds, cfg, args.batch_size, 0, device))).items()
                      if k in keep})
         train_step(ready)
+        train_step(ready)
         step_times = []
         for _ in range(n_steps):
             t0 = time.perf_counter()
@@ -187,27 +206,34 @@ def main() -> None:
         rows.append([f"training step only (tiny, {args.precision}, EMA update included)", "-",
                      fmt(step_rate, 1), "1.00x", n_steps])
 
-        for nw in (0, 2):
-            loader = make_loader(ds, cfg, args.batch_size, nw, device)
-            t = time_loader(loader, n_batches, 1 if nw == 0 else 2)
-            rate = args.batch_size / statistics.median(t)
-            data["results"][f"loader_nw{nw}"] = {"samples_per_s": rate, "n": n_batches}
-            rows.append([f"DataLoader alone, num_workers={nw}", nw, fmt(rate, 1), f"{rate / step_rate:.2f}x",
-                         n_batches])
-            it = cycle(loader)
-            next(it)
-            times = []
-            for _ in range(n_steps):
-                t0 = time.perf_counter()
-                batch = pre({k: v for k, v in next(it).items() if k in keep})
-                train_step(batch)
-                sync(device)
-                times.append(time.perf_counter() - t0)
-            loop_rate = args.batch_size / statistics.median(times)
-            data["results"][f"load_preprocess_train_nw{nw}"] = {"samples_per_s": loop_rate, "n": n_steps}
-            rows.append([f"load + preprocess + training step, num_workers={nw}", nw, fmt(loop_rate, 1),
-                         f"{loop_rate / step_rate:.2f}x", n_steps])
-            del it, loader
+        for reader in ("lerobot", "fast"):
+            use_reader(reader)
+            ds_r, _ = open_dataset(root, repo_id, cfg)
+            slow = reader == "lerobot"
+            label = "LeRobot's reader" if slow else "PocketDP3 fast reader"
+            nb = max(1, n_batches // 4) if slow else n_batches
+            ns = max(1, n_steps // 3) if slow else n_steps
+            for nw in (0, 2):
+                loader = make_loader(ds_r, cfg, args.batch_size, nw, device)
+                t = time_loader(loader, nb, 1 if nw == 0 else 2)
+                rate = args.batch_size / statistics.median(t)
+                data["results"][f"{reader}_loader_nw{nw}"] = {"samples_per_s": rate, "n": nb}
+                rows.append([f"{label}: DataLoader alone", nw, fmt(rate, 1), f"{rate / step_rate:.2f}x", nb])
+                it = cycle(loader)
+                next(it)
+                times = []
+                for _ in range(ns):
+                    t0 = time.perf_counter()
+                    batch = pre({k: v for k, v in next(it).items() if k in keep})
+                    train_step(batch)
+                    sync(device)
+                    times.append(time.perf_counter() - t0)
+                loop_rate = args.batch_size / statistics.median(times)
+                data["results"][f"{reader}_load_preprocess_train_nw{nw}"] = {"samples_per_s": loop_rate, "n": ns}
+                rows.append([f"{label}: load + preprocess + training step", nw, fmt(loop_rate, 1),
+                             f"{loop_rate / step_rate:.2f}x", ns])
+                del it, loader
+        use_reader("fast")
         table = md_table(["What", "Workers", "Samples/s", "vs training step alone", "Batches timed"], rows)
         shape = ", ".join(f"{k} {tuple(v.shape)}" for k, v in ready.items() if k in keep)
         body = (f"Dataset {source}: {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.meta.fps} fps, "

@@ -255,21 +255,23 @@ class DiffusionRunner:
 # --------------------------------------------------------------------------------------------------
 
 
-def measure(runners, method: str, n_calls: int, n_warmup: int, rounds: int) -> dict[str, dict[str, list]]:
-    """{runner key: {stage: [seconds]}}, calls interleaved over `rounds` rounds."""
-    out: dict[str, dict[str, list]] = {r.key: defaultdict(list) for r in runners}
+def measure(runners, methods, n_calls: int, n_warmup: int, rounds: int) -> list[dict[str, dict[str, list]]]:
+    """Per method, {runner key: {stage: [seconds]}}; all runners and methods interleaved over `rounds` rounds."""
+    out = [{r.key: defaultdict(list) for r in runners} for _ in methods]
     for r in runners:
-        for _ in range(n_warmup):
-            getattr(r, method)()
+        for method in methods:
+            for _ in range(n_warmup):
+                getattr(r, method)()
     per_round = max(1, n_calls // rounds)
     for _ in range(rounds):
         for r in runners:
-            for _ in range(per_round):
-                stages = getattr(r, method)()
-                for k, v in stages.items():
-                    out[r.key][k].append(v)
-                if method == "end_to_end":
-                    out[r.key]["total"].append(sum(stages.values()))
+            for i, method in enumerate(methods):
+                for _ in range(per_round):
+                    stages = getattr(r, method)()
+                    for k, v in stages.items():
+                        out[i][r.key][k].append(v)
+                    if method == "end_to_end":
+                        out[i][r.key]["total"].append(sum(stages.values()))
     return out
 
 
@@ -277,7 +279,8 @@ def main() -> None:
     parser = base_parser(__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=None, help="timed calls per fast model (default 200, quick 20)")
     parser.add_argument("--dp-calls", type=int, default=None,
-                        help="timed calls per DiffusionPolicy row (default 3 at 100 steps and 5 at 10; quick 1)")
+                        help="rounds of DiffusionPolicy calls, each 1 call at 100 DDPM steps and 2 at 10 DDIM steps "
+                             "(default 3; quick 1, with 1 call each)")
     parser.add_argument("--skip-dp", action="store_true", help="leave LeRobot's DiffusionPolicy out")
     args = parser.parse_args()
     device = setup(args)
@@ -295,22 +298,34 @@ def main() -> None:
              ReferenceRunner("base", 2, device, pipe, depth, stats)]
     names = {r.key: r.name for r in fast}
 
-    model = measure(fast, "model_only", n_calls, n_warmup, rounds)
-    split = measure(fast, "model_split", n_calls, n_warmup, rounds)
-    e2e = measure(fast, "end_to_end", n_calls, n_warmup, rounds)
+    model, split, e2e = measure(fast, ("model_only", "model_split", "end_to_end"), n_calls, n_warmup, rounds)
     counts = {r.key: {"warmup": n_warmup, "calls": len(model[r.key]["total"])} for r in fast}
 
+    tracer = next(r for r in fast if r.key == "pocketdp3_tiny_2")
+    tracer_times: list[float] = []
     if not args.skip_dp:
-        for sched, steps, default_calls in (("DDIM", 10, 5), ("DDPM", None, 3)):
-            r = DiffusionRunner(sched, steps, device, stats)
-            calls = args.dp_calls or (1 if args.quick else default_calls)
-            warm = 0 if args.quick else 1
-            res = measure([r], "end_to_end", calls, warm, 1)
-            e2e.update(res)
+        dp = [DiffusionRunner("DDIM", 10, device, stats), DiffusionRunner("DDPM", None, device, stats)]
+        dp_rounds = args.dp_calls or (1 if args.quick else 3)
+        per_round = {dp[0].key: 1 if args.quick else 2, dp[1].key: 1}
+        warm = 0 if args.quick else 1
+        for r in dp:
+            for _ in range(warm):
+                r.end_to_end()
+        res = {r.key: defaultdict(list) for r in dp}
+        for _ in range(dp_rounds):  # DP rows interleaved, with PocketDP3-tiny (2 steps) calls between them
+            for r in dp:
+                for _ in range(per_round[r.key]):
+                    stages = r.end_to_end()
+                    for k, v in stages.items():
+                        res[r.key][k].append(v)
+                    res[r.key]["total"].append(sum(stages.values()))
+                tracer_times += [sum(tracer.end_to_end().values()) for _ in range(20)]
+        for r in dp:
+            e2e[r.key] = res[r.key]
             model[r.key] = {"total": res[r.key]["sampling"]}
             names[r.key] = r.name
-            counts[r.key] = {"warmup": warm, "calls": calls}
-            del r
+            counts[r.key] = {"warmup": warm, "calls": len(res[r.key]["total"])}
+        del dp
 
     summary = {
         k: {"model_only": summarize(model[k]["total"]),
@@ -338,7 +353,8 @@ def main() -> None:
         row = [names[k], fmt(med(k, "model_only")), fmt(summary[k]["model_only"]["p90_ms"]),
                fmt(med(k, "end_to_end")), fmt(summary[k]["end_to_end"]["p90_ms"]),
                f"{ref_ratio:.2f}x" if ref_ratio else "-"]
-        row += [f"{med(d, 'end_to_end') / med(k, 'end_to_end'):,.0f}x" for d in dp_keys]
+        row += ["-" if k.startswith("diff") else f"{med(d, 'end_to_end') / med(k, 'end_to_end'):,.0f}x"
+                for d in dp_keys]
         row.append(f"{summary[k]['calls']} ({summary[k]['warmup']})")
         rows.append(row)
     table1 = md_table(headers, rows)
@@ -363,20 +379,32 @@ def main() -> None:
         for d in dp_keys:
             heads[f"{d}_over_{variant}_2steps_model"] = med(d, "model_only") / med(k, "model_only")
             heads[f"{d}_over_{variant}_2steps_e2e"] = med(d, "end_to_end") / med(k, "end_to_end")
+    if tracer_times:
+        tr = summarize(tracer_times)
+        for d in dp_keys:
+            heads[f"{d}_over_tiny_2steps_e2e_timed_between_dp_calls"] = med(d, "end_to_end") / tr["median_ms"]
     head_lines = "\n".join(f"- `{k}`: {v:,.2f}x" for k, v in heads.items())
 
     body = (
         f"Batch 1, one action chunk (PocketDP3: horizon 16, 8 actions; DiffusionPolicy: its defaults, horizon "
         f"64). Synthetic 128x128 depth frame; {n_in_crop} of {depth.size} points survive the crop before FPS "
-        f"to 512. Medians and p90 of the timed calls after warm-up; fast rows interleaved over {rounds} rounds. "
-        "DiffusionPolicy's model-only time is the sampling stage of its end-to-end calls. Random weights "
+        f"to 512. Medians and p90 of the timed calls after warm-up; fast rows (model only, split and end to end) "
+        f"interleaved over {rounds} rounds. "
+        "DiffusionPolicy rows: after a warm-up call each, rounds of 2 calls at 10 DDIM steps, 1 call at 100 "
+        "DDPM steps and 20 PocketDP3-tiny calls; its model-only time is the sampling stage of those "
+        "end-to-end calls. Random weights "
         "(latency does not depend on them); the reference runs the weights of our policy.\n\n"
         + table1 + "\n\nStage breakdown, medians of the end-to-end calls (ms); the last two columns split the "
         "model-only call into observation encoding and DDIM denoising (separate calls). For the reference, "
         "'sampling' includes its own normaliser.\n\n" + table2 + "\n\nHeadline ratios (median over median, same "
         "run; >1 means PocketDP3 is faster):\n\n" + head_lines
     )
-    data = {"n_points_in_crop": n_in_crop, "rounds": rounds, "results": summary, "names": names,
+    if tracer_times:
+        head_lines += (f"\n\nPocketDP3-tiny (2 steps) end to end, {len(tracer_times)} calls timed between the "
+                       f"DiffusionPolicy calls: median {fmt(tr['median_ms'])} ms, p90 {fmt(tr['p90_ms'])} ms (a check "
+                       "on load drift while the slow rows ran).")
+    data = {"tracer_tiny_2_e2e_between_dp": summarize(tracer_times) if tracer_times else None,
+            "n_points_in_crop": n_in_crop, "rounds": rounds, "results": summary, "names": names,
             "headline_ratios": heads}
     write_results(args, "latency", "Inference latency, batch 1, one action chunk", body, data, machine)
 
