@@ -5,10 +5,10 @@ applied to a copy of the same policy in this process only (src/ is untouched), c
 loss and the same gradients on the same batch and noise, then timed interleaved with the baseline
 (training step = forward + backward + AdamW step, batch 128, tiny, fp32 and bf16 autocast).
 
-Candidates:
-- ``max``: ``torch.max(x, dim=-2).values`` instead of ``x.amax(dim=-2)`` for the pooling over points.
-  Same forward; the backward scatters the gradient to the arg-max point through the indices instead of
-  building a (B*T, N, 256) equality mask (they differ only on exact ties of positive activations).
+Candidates (the baseline is the current code, which pools with ``torch.max`` since commit d441258):
+- ``amax``: the earlier pooling, ``x.amax(dim=-2)``, kept for the record. Same forward; its backward
+  builds a (B*T, N, 256) equality mask to spread the gradient over ties, where ``torch.max`` scatters it
+  to the arg-max point through the saved indices (they differ only on exact ties of positive activations).
 - ``relu_inplace``: ReLU(inplace=True) in the per-point MLP (fewer (B*T, N, C) buffers).
 - ``compile``: ``torch.compile`` of the point encoder (fuses LayerNorm + ReLU); only with ``--compile``.
 
@@ -42,29 +42,26 @@ from benchmarks._common import (  # noqa: E402
 from benchmarks.train_throughput import synthetic_batch  # noqa: E402
 
 
-def _forward_max(self, points):
+def _forward_amax(self, points):
     features = self.point_mlp(points)  # (B, N, C)
-    return self.projection(torch.max(features, dim=-2).values)
+    return self.projection(features.amax(dim=-2))
+
+
+def _relu_inplace(policy) -> None:
+    for m in policy.model.obs_encoder.pointcloud.point_mlp:
+        if isinstance(m, torch.nn.ReLU):
+            m.inplace = True
 
 
 def make_variants(policy, with_compile: bool) -> dict:
     variants = {"baseline": policy}
     p = copy.deepcopy(policy)
     enc = p.model.obs_encoder.pointcloud
-    enc.forward = types.MethodType(_forward_max, enc)
-    variants["max"] = p
+    enc.forward = types.MethodType(_forward_amax, enc)
+    variants["amax"] = p
     p = copy.deepcopy(policy)
-    for m in p.model.obs_encoder.pointcloud.point_mlp:
-        if isinstance(m, torch.nn.ReLU):
-            m.inplace = True
+    _relu_inplace(p)
     variants["relu_inplace"] = p
-    p = copy.deepcopy(policy)
-    enc = p.model.obs_encoder.pointcloud
-    enc.forward = types.MethodType(_forward_max, enc)
-    for m in enc.point_mlp:
-        if isinstance(m, torch.nn.ReLU):
-            m.inplace = True
-    variants["max+relu_inplace"] = p
     if with_compile:
         p = copy.deepcopy(policy)
         p.model.obs_encoder.pointcloud.compile()
