@@ -86,7 +86,8 @@ def train(policy: str, task: str, data: Path, steps: int, seed: int, batch: int,
         pixels = str(policy.startswith("diffusion")).lower()
         cmd += ["--env.type=metaworld_pointcloud", f"--env.task={task}", f"--env.use_pixels={pixels}",
                 f"--env_eval_freq={eval_freq}",
-                f"--eval.n_episodes={eval_episodes}", f"--eval.batch_size={eval_episodes}"]
+                f"--eval.n_episodes={eval_episodes}", f"--eval.batch_size={eval_episodes}",
+                "--eval.use_async_envs=false"]
     _run(cmd, log)
 
 
@@ -102,7 +103,7 @@ def evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, log: Pa
     _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu",
           "--env.type=metaworld_pointcloud", f"--env.task={task}", f"--env.use_pixels={str(pixels).lower()}",
           f"--eval.n_episodes={episodes}",
-          f"--eval.batch_size={episodes}", f"--seed={seed}", f"--output_dir={out}"], log)
+          f"--eval.batch_size={episodes}", "--eval.use_async_envs=false", f"--seed={seed}", f"--output_dir={out}"], log)
     return json.loads((out / "eval_info.json").read_text())["overall"]
 
 

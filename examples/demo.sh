@@ -7,7 +7,7 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 WANDB_MODE=disabled PYTHON
 export TASK="${TASK:-button-press-topdown-v3}"
 OUT="${OUT:-outputs/demo}"
 export DATA="$OUT/data/$TASK" RUN="$OUT/train" EVAL_OUT="$OUT/eval"
-export STEPS="${STEPS:-1000}" BATCH="${BATCH:-128}" EVAL_FREQ="${EVAL_FREQ:-250}"
+export STEPS="${STEPS:-1500}" BATCH="${BATCH:-64}" EVAL_FREQ="${EVAL_FREQ:-500}"
 start=$(date +%s)
 
 # LeRobot prints a long torchcodec/FFmpeg warning at import on machines without FFmpeg; it is harmless here

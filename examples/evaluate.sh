@@ -11,5 +11,5 @@ SEED="${SEED:-1000}"
 rm -rf "$EVAL_OUT"
 lerobot-eval --policy.path="$CKPT" --policy.device=cpu \
   --env.type=metaworld_pointcloud --env.task="$TASK" --env.use_pixels="${USE_PIXELS:-false}" \
-  --eval.n_episodes="$EPISODES" --eval.batch_size="$EPISODES" --seed="$SEED" \
+  --eval.n_episodes="$EPISODES" --eval.batch_size="$EPISODES" --eval.use_async_envs=false --seed="$SEED" \
   --output_dir="$EVAL_OUT" ${EVAL_ARGS:-}

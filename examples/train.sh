@@ -23,7 +23,7 @@ lerobot-train \
   --policy.push_to_hub=false \
   --dataset.repo_id="$REPO_ID" --dataset.root="$DATA" \
   --env.type=metaworld_pointcloud --env.task="$TASK" --env.use_pixels="${USE_PIXELS:-false}" \
-  --env_eval_freq="$EVAL_FREQ" --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size="$EVAL_EPISODES" \
+  --env_eval_freq="$EVAL_FREQ" --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size="$EVAL_EPISODES" --eval.use_async_envs=false \
   --steps="$STEPS" --batch_size="$BATCH" --save_freq="$STEPS" --log_freq=50 \
   --num_workers="$WORKERS" --seed="$SEED" --output_dir="$RUN" --wandb.enable=false ${TRAIN_ARGS:-} \
   2>&1 | tee "$RUN.log"
