@@ -7,7 +7,7 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 WANDB_MODE=disabled PYTHON
 export TASK="${TASK:-button-press-topdown-v3}"
 OUT="${OUT:-outputs/demo}"
 export DATA="$OUT/data/$TASK" RUN="$OUT/train" EVAL_OUT="$OUT/eval"
-export STEPS="${STEPS:-1500}" BATCH="${BATCH:-64}" EVAL_FREQ="${EVAL_FREQ:-500}"
+export STEPS="${STEPS:-1500}" BATCH="${BATCH:-64}" EVAL_FREQ="${EVAL_FREQ:-750}"
 start=$(date +%s)
 
 # LeRobot prints a long torchcodec/FFmpeg warning at import on machines without FFmpeg; it is harmless here
@@ -20,7 +20,8 @@ examples/collect.sh 2>&1 | tee "$OUT/collect.log" | quiet
 t_collect=$(date +%s)
 echo "== 2/3 train PocketDP3-tiny for $STEPS steps (batch $BATCH, bf16 autocast), evaluating every $EVAL_FREQ steps"
 rm -rf "$RUN"
-examples/train.sh 2>&1 | quiet | grep -E "step:|Eval policy|Suite overall|End of training|Error|error" || true
+examples/train.sh 2>&1 | tr '\r' '\n' | grep --line-buffered -E "ot_train.py.*(step:[0-9]+[0-9K]* |Eval policy|End of training)|Suite overall|Error" \
+  | sed -u -E "s/.*ot_train.py:[0-9]+ //; s/.*'pc_success': ([0-9]+)[0-9.]*, 'n_episodes': ([0-9]+).*/  success \1% of \2 episodes/" || true
 [ -f "$RUN/checkpoints/last/pretrained_model/model.safetensors" ] || { echo "training failed: see $RUN.log" >&2; exit 1; }
 t_train=$(date +%s)
 echo "== 3/3 evaluate the final EMA weights with lerobot-eval (20 episodes, seeds 1000-1019)"
@@ -28,4 +29,5 @@ CKPT="$RUN/checkpoints/last/pretrained_model" examples/evaluate.sh > "$OUT/eval.
 t_eval=$(date +%s)
 
 python examples/summary.py --out "$OUT" --task "$TASK" \
-  --seconds "collect=$((t_collect - start)),train=$((t_train - t_collect)),eval=$((t_eval - t_train)),total=$((t_eval - start))"
+  --seconds "collect=$((t_collect - start)),train=$((t_train - t_collect)),eval=$((t_eval - t_train)),total=$((t_eval - start))" \
+  2>&1 | quiet

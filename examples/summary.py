@@ -73,7 +73,9 @@ def main() -> None:
     print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes")
     if points:
         curve_txt = ", ".join(f"{pt.step}: {pt.success:.0f}%" for pt in points)
-        print(f"  during training ({points[0].n_episodes} episodes each): {curve_txt}; SR5 {sr5(points):.0f}%")
+        best = min(5, len(points))
+        print(f"  during training ({points[0].n_episodes} episodes each): {curve_txt}; "
+              f"mean of the {best} best (SR5 with {len(points)} evaluations): {sr5(points):.0f}%")
     print(f"  parameters: {count_parameters(policy):,} ({count_parameters(policy) / 1e6:.2f}M)")
     print(f"  latency: {latency:.1f} ms per action chunk of {policy.config.n_action_steps} actions "
           f"(batch 1, {policy.config.num_inference_steps} DDIM steps, {torch.get_num_threads()} threads)")
