@@ -8,6 +8,10 @@ episodes), then for each policy, seed and budget the stock `lerobot-train`, then
 * `minutes:M` the same wall-clock training minutes on this machine: a 30-step calibration run measures each
   policy's seconds per step (data + update), and the step count is set to fit M minutes.
 
+The point-cloud policies train on the same episodes (same seeds, same expert) collected without the RGB column,
+since LeRobot's loader decodes every image column whether a policy reads it or not
+(`--pointcloud-policies-on-image-data` gives them the RGB dataset too).
+
 The paper's protocol (3 seeds, 3000 epochs, SR5 from evaluations during training) is
 `--seeds 0,1,2 --budget steps:<3000 epochs in steps> --eval-freq <K>`; the run writes SR5 when `--eval-freq`
 is set. Results: benchmarks/results/success_<tag>.md and .json, and a PNG of success against parameters.
@@ -68,11 +72,13 @@ def _run(cmd: list[str], log: Path) -> None:
         raise RuntimeError(f"{cmd[0]} failed ({code}); log {log}:\n{tail}")
 
 
-def collect(task: str, work: Path) -> Path:
-    data = work / "data" / task
+def collect(task: str, work: Path, images: bool = True) -> Path:
+    """The 10-demo dataset of `task` (seeds 0.. as always, so with or without RGB the episodes are the same)."""
+    data = work / ("data" if images else "data_no_image") / task
     if not (data / "meta" / "info.json").exists():
         _run([str(BIN / "lerobot-pocketdp3-collect"), "--task", task, "--episodes", "10", "--root", str(data),
-              "--repo-id", f"local/mw-{task}", "--no-progress"], work / "logs" / f"collect_{task}.log")
+              "--repo-id", f"local/mw-{task}", "--no-progress", *([] if images else ["--no-image"])],
+             work / "logs" / f"collect_{task}{'' if images else '_no_image'}.log")
     return data
 
 
@@ -118,6 +124,9 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 1000...)")
     p.add_argument("--eval-freq", type=int, default=0, help="also evaluate during training (for SR5)")
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_success")
+    p.add_argument("--pointcloud-policies-on-image-data", action="store_true",
+                   help="train PocketDP3 on the dataset with RGB too (it then pays LeRobot's PNG decoding in the "
+                        "loader); by default it gets the same episodes collected without the image column")
     args = p.parse_args()
     budgets = args.budget or ["steps:1000", "minutes:8"]
     tasks, policies = args.tasks.split(","), args.policies.split(",")
@@ -128,9 +137,10 @@ def main() -> None:
     machine = machine_info("cpu")
     rows, records = [], []
     for task in tasks:
-        data = collect(task, args.work)
         for policy in policies:
-            calib = args.work / "runs" / task / policy / "calibration"
+            images = policy.startswith("diffusion") or args.pointcloud_policies_on_image_data
+            data = collect(task, args.work, images=images)
+            calib = args.work / "runs" / task / policy / ("calibration" if images else "calibration_no_image")
             if not (calib / "train.log").exists():
                 train(policy, task, data, 30, 0, args.batch_size, calib / "run", calib / "train.log", 0, 0)
             sps = seconds_per_step(calib / "train.log")
@@ -139,7 +149,7 @@ def main() -> None:
                 kind, value = budget.split(":")
                 steps = int(value) if kind == "steps" else max(int(float(value) * 60 / sps), 1)
                 for seed in seeds:
-                    name = f"{kind}{value}_seed{seed}"
+                    name = f"{kind}{value}_seed{seed}" + ("" if images else "_no_image")
                     run = args.work / "runs" / task / policy / name
                     t0 = time.time()
                     train(policy, task, data, steps, seed, args.batch_size, run / "train", run / "train.log",
@@ -150,6 +160,7 @@ def main() -> None:
                     overall = evaluate(ckpt, task, args.episodes, 1000, run / "eval", run / "eval.log",
                                        pixels=policy.startswith("diffusion"))
                     record = {"task": task, "policy": policy, "label": LABELS[policy], "budget": budget,
+                              "dataset": "with RGB" if images else "same episodes, no RGB column",
                               "seed": seed, "steps": steps, "seconds_per_step": sps, "params": params,
                               "train_minutes": train_min, "eval_minutes": (time.time() - t1) / 60,
                               "success": overall["pc_success"], "n_episodes": overall["n_episodes"]}
@@ -159,12 +170,14 @@ def main() -> None:
                         points = parse_train_log(run / "train.log")
                         record["sr5"] = sr5(points) if points else None
                     records.append(record)
-                    rows.append([task, LABELS[policy], f"{params / 1e6:.2f}M", budget, seed, steps, f"{sps:.2f}",
+                    rows.append([task, LABELS[policy], record["dataset"], f"{params / 1e6:.2f}M", budget, seed, steps,
+                                 f"{sps:.2f}",
                                  f"{train_min:.1f}", f"{overall['pc_success']:.0f}% of {overall['n_episodes']}"]
                                 + ([f"{record['sr5']:.0f}%" if record.get("sr5") is not None else "-"]
                                    if args.eval_freq else []))
                     print(rows[-1], flush=True)
-    headers = ["task", "policy", "params", "budget", "seed", "steps", "s/step", "train min", "success (lerobot-eval)"]
+    headers = ["task", "policy", "data", "params", "budget", "seed", "steps", "s/step", "train min",
+               "success (lerobot-eval)"]
     headers += ["SR5"] if args.eval_freq else []
     body = md_table(headers, rows) + (
         "\n\nSuccess: lerobot-eval on metaworld_pointcloud, seeds 1000.., the final (EMA for PocketDP3) weights. "
