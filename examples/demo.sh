@@ -20,9 +20,9 @@ examples/collect.sh 2>&1 | tee "$OUT/collect.log" | quiet
 t_collect=$(date +%s)
 echo "== 2/3 train PocketDP3-tiny for $STEPS steps (batch $BATCH, bf16 autocast), evaluating every $EVAL_FREQ steps"
 rm -rf "$RUN"
-examples/train.sh 2>&1 | tr '\r' '\n' | grep --line-buffered -E "ot_train.py.*(step:[0-9]+[0-9K]* |Eval policy|End of training)|Suite overall|Error" \
+examples/train.sh 2>&1 | tr '\r' '\n' | grep --line-buffered -E "ot_train.py.*(step:[0-9]+[0-9K]* |Eval policy|End of training)|Suite overall" \
   | sed -u -E "s/.*ot_train.py:[0-9]+ //; s/.*'pc_success': ([0-9]+)[0-9.]*, 'n_episodes': ([0-9]+).*/  success \1% of \2 episodes/" || true
-[ -f "$RUN/checkpoints/last/pretrained_model/model.safetensors" ] || { echo "training failed: see $RUN.log" >&2; exit 1; }
+[ -f "$RUN/checkpoints/last/pretrained_model/model.safetensors" ] || { tail -20 "$RUN.log"; echo "training failed: see $RUN.log" >&2; exit 1; }
 t_train=$(date +%s)
 echo "== 3/3 evaluate the final EMA weights with lerobot-eval (20 episodes, seeds 1000-1019)"
 CKPT="$RUN/checkpoints/last/pretrained_model" examples/evaluate.sh > "$OUT/eval.log" 2>&1 || { tail -20 "$OUT/eval.log"; exit 1; }
