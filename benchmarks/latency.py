@@ -97,6 +97,17 @@ class Stopwatch:
         self._t = now
 
 
+def pointcloud_stages(sw: Stopwatch, pipe, depth):
+    """Depth (H, W) -> (N, 3) points through the pipeline's stages, each lapped on `sw`."""
+    world = pipe.world_points(depth)
+    sw.lap("back-project")
+    cropped = pipe.crop(world)
+    sw.lap("crop")
+    cloud = pipe.sample(cropped)
+    sw.lap("FPS")
+    return cloud
+
+
 class PocketRunner:
     """PocketDP3 (ours) at a given variant and step count."""
 
@@ -137,12 +148,7 @@ class PocketRunner:
     @torch.no_grad()
     def end_to_end(self) -> dict[str, float]:
         sw = Stopwatch(self.device)
-        world = self.pipe.world_points(self.depth)
-        sw.lap("back-project")
-        cropped = self.pipe.crop(world)
-        sw.lap("crop")
-        cloud = self.pipe.sample(cropped)
-        sw.lap("FPS")
+        cloud = pointcloud_stages(sw, self.pipe, self.depth)
         obs = self.pre({OBS_POINTCLOUD: cloud, OBS_STATE: torch.from_numpy(self.state)})
         batch = {k: torch.stack([self.prev[k], obs[k]], dim=1) for k in (OBS_POINTCLOUD, OBS_STATE)}
         self.prev = obs
@@ -193,12 +199,7 @@ class ReferenceRunner:
     @torch.no_grad()
     def end_to_end(self) -> dict[str, float]:
         sw = Stopwatch(self.device)
-        world = self.pipe.world_points(self.depth)
-        sw.lap("back-project")
-        cropped = self.pipe.crop(world)
-        sw.lap("crop")
-        cloud = self.pipe.sample(cropped)
-        sw.lap("FPS")
+        cloud = pointcloud_stages(sw, self.pipe, self.depth)
         obs = {"point_cloud": torch.from_numpy(cloud)[None].to(self.device),
                "agent_pos": self.state[None].to(self.device)}
         raw = {k: torch.stack([self.prev[k], obs[k]], dim=1) for k in obs}
