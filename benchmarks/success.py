@@ -113,17 +113,36 @@ def evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, log: Pa
     return json.loads((out / "eval_info.json").read_text())["overall"]
 
 
+def _steps_for(budget: str, sps: float, max_minutes: float | None) -> tuple[int, int | None]:
+    """(steps to run, steps asked) for a budget: `minutes:M` fits M minutes at `sps`; `steps:N` is N, cut to what
+    fits `max_minutes` when that is set (then the row says how far the policy got)."""
+    kind, value = budget.split(":")
+    if kind == "minutes":
+        return max(int(float(value) * 60 / sps), 1), None
+    if kind != "steps":
+        raise SystemExit(f"--budget must be steps:N or minutes:M, got {budget!r}")
+    asked = int(value)
+    if max_minutes is not None:
+        return min(asked, max(int(max_minutes * 60 / sps), 1)), asked
+    return asked, asked
+
+
 def main() -> None:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--tasks", default="button-press-topdown-v3,assembly-v3,coffee-button-v3")
     p.add_argument("--policies", default="tiny,base,diffusion-small")
     p.add_argument("--seeds", default="0")
-    p.add_argument("--budget", action="append", default=None,
-                   help="steps:N or minutes:M (repeatable; default steps:1000 and minutes:8)")
+    p.add_argument("--budget", action="extend", nargs="+", default=None,
+                   help="steps:N and/or minutes:M (one or more, repeatable; default steps:1000 minutes:8)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="cap on the training minutes of a steps: budget; a policy too slow to reach N steps in it "
+                        "trains for what fits and its row says how far it got (default: no cap)")
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 1000...)")
     p.add_argument("--eval-freq", type=int, default=0, help="also evaluate during training (for SR5)")
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_success")
+    p.add_argument("--report-only", action="store_true",
+                   help="train nothing: table the runs already in --work, the missing ones as 'not run'")
     p.add_argument("--pointcloud-policies-on-image-data", action="store_true",
                    help="train PocketDP3 on the dataset with RGB too (it then pays LeRobot's PNG decoding in the "
                         "loader); by default it gets the same episodes collected without the image column")
@@ -139,40 +158,57 @@ def main() -> None:
     for task in tasks:
         for policy in policies:
             images = policy.startswith("diffusion") or args.pointcloud_policies_on_image_data
-            data = collect(task, args.work, images=images)
-            calib = args.work / "runs" / task / policy / ("calibration" if images else "calibration_no_image")
+            suffix = "" if images else "_no_image"
+            calib = args.work / "runs" / task / policy / f"calibration{suffix}"
             if not (calib / "train.log").exists():
+                if args.report_only:
+                    rows.append([task, LABELS[policy], "-", "-", ", ".join(budgets), "-", "-", "-", "-", "not run"])
+                    continue
+                data = collect(task, args.work, images=images)
                 train(policy, task, data, 30, 0, args.batch_size, calib / "run", calib / "train.log", 0, 0)
             sps = seconds_per_step(calib / "train.log")
             params = int(_PARAMS.search((calib / "train.log").read_text()).group(1))
             for budget in budgets:
-                kind, value = budget.split(":")
-                steps = int(value) if kind == "steps" else max(int(float(value) * 60 / sps), 1)
+                steps, asked = _steps_for(budget, sps, args.max_minutes)
                 for seed in seeds:
-                    name = f"{kind}{value}_seed{seed}" + ("" if images else "_no_image")
-                    run = args.work / "runs" / task / policy / name
-                    t0 = time.time()
-                    train(policy, task, data, steps, seed, args.batch_size, run / "train", run / "train.log",
-                          args.eval_freq, args.episodes)
-                    train_min = (time.time() - t0) / 60
-                    ckpt = run / "train" / "checkpoints" / "last" / "pretrained_model"
-                    t1 = time.time()
-                    overall = evaluate(ckpt, task, args.episodes, 1000, run / "eval", run / "eval.log",
-                                       pixels=policy.startswith("diffusion"))
-                    record = {"task": task, "policy": policy, "label": LABELS[policy], "budget": budget,
-                              "dataset": "with RGB" if images else "same episodes, no RGB column",
-                              "seed": seed, "steps": steps, "seconds_per_step": sps, "params": params,
-                              "train_minutes": train_min, "eval_minutes": (time.time() - t1) / 60,
-                              "success": overall["pc_success"], "n_episodes": overall["n_episodes"]}
-                    if args.eval_freq:
-                        from lerobot_pocketdp3.metrics import parse_train_log, sr5
+                    # Runs are keyed by what was trained, so two budgets that come to the same step count share one.
+                    run = args.work / "runs" / task / policy / f"steps{steps}_seed{seed}{suffix}"
+                    done = run / "record.json"
+                    if not done.exists() and args.report_only:
+                        rows.append([task, LABELS[policy], "-", f"{params / 1e6:.2f}M", budget, seed, steps,
+                                     f"{sps:.2f}", "-", "not run"])
+                        continue
+                    if not done.exists():
+                        data = collect(task, args.work, images=images)
+                        t0 = time.time()
+                        train(policy, task, data, steps, seed, args.batch_size, run / "train", run / "train.log",
+                              args.eval_freq, args.episodes)
+                        train_min = (time.time() - t0) / 60
+                        ckpt = run / "train" / "checkpoints" / "last" / "pretrained_model"
+                        t1 = time.time()
+                        overall = evaluate(ckpt, task, args.episodes, 1000, run / "eval", run / "eval.log",
+                                           pixels=policy.startswith("diffusion"))
+                        run_record = {"task": task, "policy": policy, "label": LABELS[policy],
+                                      "dataset": "with RGB" if images else "same episodes, no RGB column",
+                                      "seed": seed, "steps": steps, "seconds_per_step": sps, "params": params,
+                                      "batch_size": args.batch_size, "train_minutes": train_min,
+                                      "eval_minutes": (time.time() - t1) / 60, "success": overall["pc_success"],
+                                      "n_episodes": overall["n_episodes"]}
+                        if args.eval_freq:
+                            from lerobot_pocketdp3.metrics import parse_train_log, sr5
 
-                        points = parse_train_log(run / "train.log")
-                        record["sr5"] = sr5(points) if points else None
+                            points = parse_train_log(run / "train.log")
+                            run_record["sr5"] = sr5(points) if points else None
+                        done.write_text(json.dumps(run_record, indent=1))
+                    record = {**json.loads(done.read_text()), "budget": budget, "steps_asked": asked,
+                              "budget_reached": asked is None or steps == asked}
                     records.append(record)
-                    rows.append([task, LABELS[policy], record["dataset"], f"{params / 1e6:.2f}M", budget, seed, steps,
-                                 f"{sps:.2f}",
-                                 f"{train_min:.1f}", f"{overall['pc_success']:.0f}% of {overall['n_episodes']}"]
+                    got = str(steps)
+                    if not record["budget_reached"]:
+                        got += f" of {asked} ({args.max_minutes:g}-min cap)"
+                    rows.append([task, LABELS[policy], record["dataset"], f"{params / 1e6:.2f}M", budget, seed, got,
+                                 f"{sps:.2f}", f"{record['train_minutes']:.1f}",
+                                 f"{record['success']:.0f}% of {record['n_episodes']}"]
                                 + ([f"{record['sr5']:.0f}%" if record.get("sr5") is not None else "-"]
                                    if args.eval_freq else []))
                     print(rows[-1], flush=True)
@@ -182,8 +218,10 @@ def main() -> None:
     body = md_table(headers, rows) + (
         "\n\nSuccess: lerobot-eval on metaworld_pointcloud, seeds 1000.., the final (EMA for PocketDP3) weights. "
         "s/step: data + update seconds per step in a 30-step calibration run, which sets the step count of a "
-        "`minutes:` budget. Train minutes include lerobot-train's start-up and checkpointing."
-    )
+        "`minutes:` budget (and of a capped `steps:` budget). Train minutes include lerobot-train's start-up and "
+        "checkpointing. A row that shares its step count with another budget's row is the same run."
+    ) + ("\n\nTabled from the runs already in the work folder (`benchmarks/success_cpu.sh` has the calls that "
+         "trained them); the same command without `--report-only` trains what is missing." if args.report_only else "")
     write_results(args, "success", "Success side by side (lerobot-train + lerobot-eval)", body,
                   {"records": records}, machine)
 

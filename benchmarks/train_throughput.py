@@ -147,7 +147,7 @@ def main() -> None:
         print(json.dumps(worker(json.loads(sys.argv[2]))))
         return
     parser = base_parser(__doc__.splitlines()[0])
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[128, 32])
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[128, 64])
     parser.add_argument("--variants", nargs="+", default=None, help="default tiny base (quick: tiny)")
     parser.add_argument("--steps", type=int, default=None,
                         help="timed steps per pass at batch 128 (default 6, quick 2); smaller batches get "
