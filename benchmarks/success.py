@@ -5,8 +5,9 @@ episodes), then for each policy, seed and budget the stock `lerobot-train`, then
 `metaworld_pointcloud` with the same seeds. Two kinds of budget:
 
 * `steps:N`   the same number of optimizer steps for every policy;
-* `minutes:M` the same wall-clock training minutes on this machine: a 30-step calibration run measures each
-  policy's seconds per step (data + update), and the step count is set to fit M minutes.
+* `minutes:M` the same wall-clock training minutes on this machine: a 50-step calibration run measures each
+  policy's seconds per step (data + update, median of the 10-step windows after the first), and the step count
+  is set to fit M minutes.
 
 The point-cloud policies train on the same episodes (same seeds, same expert) collected without the RGB column,
 since LeRobot's loader decodes every image column whether a policy reads it or not
@@ -28,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import statistics
 import subprocess
 import sys
 import time
@@ -54,6 +56,7 @@ LABELS = {
     "diffusion": "LeRobot DiffusionPolicy, defaults (10 DDIM steps)",
     "diffusion-small": "LeRobot DiffusionPolicy, SMALLER: down_dims 64/128/256 (10 DDIM steps)",
 }
+CALIBRATION_STEPS = 50  # logged every 10: four windows after the warm-up one
 _STEP_LINE = re.compile(r"step:(\d+) .*updt_s:([0-9.]+) data_s:([0-9.]+)")
 _PARAMS = re.compile(r"num_learnable_params=(\d+)")
 
@@ -98,10 +101,10 @@ def train(policy: str, task: str, data: Path, steps: int, seed: int, batch: int,
 
 
 def seconds_per_step(log: Path) -> float:
-    """Mean data + update seconds per step over the logged windows after the first one (warm-up)."""
-    rows = [(float(u), float(d)) for _, u, d in _STEP_LINE.findall(log.read_text(errors="replace"))]
-    rows = rows[1:] or rows
-    return sum(u + d for u, d in rows) / len(rows)
+    """Median data + update seconds per step over the logged 10-step windows after the first (warm-up); the median
+    so that one window slowed by something else on the machine does not set the budget."""
+    rows = [float(u) + float(d) for _, u, d in _STEP_LINE.findall(log.read_text(errors="replace"))]
+    return statistics.median(rows[1:] or rows)
 
 
 def evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, log: Path, pixels: bool) -> dict:
@@ -165,7 +168,8 @@ def main() -> None:
                     rows.append([task, LABELS[policy], "-", "-", ", ".join(budgets), "-", "-", "-", "-", "not run"])
                     continue
                 data = collect(task, args.work, images=images)
-                train(policy, task, data, 30, 0, args.batch_size, calib / "run", calib / "train.log", 0, 0)
+                train(policy, task, data, CALIBRATION_STEPS, 0, args.batch_size, calib / "run", calib / "train.log",
+                      0, 0)
             sps = seconds_per_step(calib / "train.log")
             params = int(_PARAMS.search((calib / "train.log").read_text()).group(1))
             for budget in budgets:
@@ -217,7 +221,8 @@ def main() -> None:
     headers += ["SR5"] if args.eval_freq else []
     body = md_table(headers, rows) + (
         "\n\nSuccess: lerobot-eval on metaworld_pointcloud, seeds 1000.., the final (EMA for PocketDP3) weights. "
-        "s/step: data + update seconds per step in a 30-step calibration run, which sets the step count of a "
+        "s/step: data + update seconds per step (median of 10-step windows) in a short calibration run, which sets "
+        "the step count of a "
         "`minutes:` budget (and of a capped `steps:` budget). Train minutes include lerobot-train's start-up and "
         "checkpointing. A row that shares its step count with another budget's row is the same run."
     ) + ("\n\nTabled from the runs already in the work folder (`benchmarks/success_cpu.sh` has the calls that "

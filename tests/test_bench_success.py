@@ -29,14 +29,15 @@ def test_unknown_budget_kind_is_one_error():
         _steps_for("epochs:3", 0.4, None)
 
 
-def test_seconds_per_step_skips_the_warm_up_window(tmp_path):
+def test_seconds_per_step_skips_warm_up_and_a_slow_window(tmp_path):
     log = tmp_path / "train.log"
     log.write_text("\n".join([
-        "INFO step:10 smpl:640 loss:1.0 updt_s:3.000 data_s:1.000 smp/s:16",
+        "INFO step:10 smpl:640 loss:1.0 updt_s:3.000 data_s:1.000 smp/s:16",  # warm-up: left out
         "INFO step:20 smpl:1K loss:0.9 updt_s:0.300 data_s:0.100 smp/s:160",
-        "INFO step:30 smpl:2K loss:0.8 updt_s:0.200 data_s:0.000 smp/s:320",
+        "INFO step:30 smpl:2K loss:0.8 updt_s:1.900 data_s:0.100 smp/s:32",  # something else ran: the median
+        "INFO step:40 smpl:2K loss:0.8 updt_s:0.350 data_s:0.000 smp/s:180",
     ]))
-    assert seconds_per_step(log) == pytest.approx(0.3)
+    assert seconds_per_step(log) == pytest.approx(0.4)
 
 
 def _cached_run(work: Path, task: str, policy: str, steps: int, success: float) -> None:
