@@ -214,8 +214,10 @@ def pocketdp3_config(variant: str = "tiny", num_inference_steps: int = 2, device
     )
 
 
-def diffusion_config(scheduler: str = "DDPM", num_inference_steps: int | None = None, device: str = "cpu"):
-    """LeRobot DiffusionConfig for image (3, 128, 128) + state (9,) -> action (4,), its defaults otherwise.
+def diffusion_config(scheduler: str = "DDPM", num_inference_steps: int | None = None, device: str = "cpu",
+                     **kwargs):
+    """LeRobot DiffusionConfig for image (3, 128, 128) + state (9,) -> action (4,), its defaults otherwise
+    (`kwargs` override fields, e.g. MetaWorld's horizon 16).
 
     `pretrained_backbone_weights=None`: the ResNet-18 starts from random weights and nothing is downloaded.
     """
@@ -227,7 +229,7 @@ def diffusion_config(scheduler: str = "DDPM", num_inference_steps: int | None = 
                         OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,))},
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
         pretrained_backbone_weights=None, noise_scheduler_type=scheduler,
-        num_inference_steps=num_inference_steps, device=device,
+        num_inference_steps=num_inference_steps, device=device, **kwargs,
     )
 
 

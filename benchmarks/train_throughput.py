@@ -1,9 +1,13 @@
-"""Training throughput (samples/s) and peak memory: PocketDP3 against the reference network.
+"""Training throughput (samples/s) and peak memory: PocketDP3 against the reference network and LeRobot's
+DiffusionPolicy.
 
 One step = loss forward + backward + AdamW step (lr 1e-4, betas (0.95, 0.999), wd 1e-8) on a synthetic,
 already normalised batch of MetaWorld shapes: pointcloud (B, 2, 512, 3), state (B, 2, 9), action (B, 16, 4).
 PocketDP3's EMA update (lerobot-train calls ``policy.update()`` after each step) is timed separately,
-since the reference step has none. Batch 128 (the paper's) and 32; fp32 and bf16 autocast
+since the reference step has none. LeRobot's DiffusionPolicy trains on the same batch plus a normalised image
+(B, 2, 3, 128, 128), with its defaults and the MetaWorld horizon 16 / 8 actions that `success.py` trains
+(ResNet-18 from random weights), bf16 only and fewer timed steps (its steps take seconds here); `--no-diffusion`
+leaves it out. Batch 128 (the paper's) and 64 (the demo's); fp32 and bf16 autocast
 (``torch.autocast(device, dtype=torch.bfloat16)``). Each configuration runs in a fresh subprocess so
 its peak memory is its own: CPU, peak RSS (``ru_maxrss``) minus the RSS before the first step; CUDA,
 ``torch.cuda.max_memory_allocated`` minus the memory allocated before the first step.
@@ -30,11 +34,14 @@ import torch  # noqa: E402
 from benchmarks._common import (  # noqa: E402
     ACTION,
     ACTION_DIM,
+    IMAGE_SHAPE,
     N_POINTS,
+    OBS_IMAGE,
     OBS_POINTCLOUD,
     OBS_STATE,
     STATE_DIM,
     base_parser,
+    diffusion_config,
     fmt,
     machine_info,
     md_table,
@@ -48,8 +55,10 @@ from benchmarks._common import (  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 
 
-def synthetic_batch(batch_size: int, device, horizon: int = 16, n_obs_steps: int = 2, seed: int = 0) -> dict:
-    """Normalised LeRobot-style batch: pointcloud (B, To, 512, 3), state (B, To, 9), action (B, H, 4)."""
+def synthetic_batch(batch_size: int, device, horizon: int = 16, n_obs_steps: int = 2, seed: int = 0,
+                    image: bool = False) -> dict:
+    """Normalised LeRobot-style batch: pointcloud (B, To, 512, 3), state (B, To, 9), action (B, H, 4), and with
+    `image` an RGB image (B, To, 3, 128, 128) for DiffusionPolicy."""
     g = torch.Generator().manual_seed(seed)
     batch = {
         OBS_POINTCLOUD: torch.rand(batch_size, n_obs_steps, N_POINTS, 3, generator=g) * 2 - 1,
@@ -57,6 +66,8 @@ def synthetic_batch(batch_size: int, device, horizon: int = 16, n_obs_steps: int
         ACTION: torch.rand(batch_size, horizon, ACTION_DIM, generator=g) * 2 - 1,
         "action_is_pad": torch.zeros(batch_size, horizon, dtype=torch.bool),
     }
+    if image:
+        batch[OBS_IMAGE] = torch.randn(batch_size, n_obs_steps, *IMAGE_SHAPE, generator=g)
     return {k: v.to(device) for k, v in batch.items()}
 
 
@@ -71,6 +82,11 @@ def build(impl: str, variant: str, device):
     from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 
     torch.manual_seed(0)
+    if impl == "diffusion":
+        from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+        dp = DiffusionPolicy(diffusion_config(horizon=16, n_action_steps=8, device=str(device))).to(device).train()
+        return dp, lambda b: dp.forward(b)[0], None
     policy = PocketDP3Policy(pocketdp3_config(variant, device=str(device))).to(device)
     if impl == "ours":
         policy.train()
@@ -93,7 +109,7 @@ def worker(spec: dict) -> dict:
     if spec.get("compile"):
         module.compile()
     opt = torch.optim.AdamW(module.parameters(), lr=1e-4, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-8)
-    batch = synthetic_batch(spec["batch_size"], device)
+    batch = synthetic_batch(spec["batch_size"], device, image=spec["impl"] == "diffusion")
     dtype = torch.bfloat16 if spec["precision"] == "bf16" else None
 
     def step():
@@ -155,6 +171,7 @@ def main() -> None:
     parser.add_argument("--passes", type=int, default=None,
                         help="passes over all configurations, in alternating order (default 2, quick 1)")
     parser.add_argument("--compile", action="store_true", help="also run ours with module.compile()")
+    parser.add_argument("--no-diffusion", action="store_true", help="leave LeRobot's DiffusionPolicy out")
     args = parser.parse_args()
     device = setup(args)
     machine = machine_info(device)
@@ -173,6 +190,11 @@ def main() -> None:
                                   "variant": variant, "batch_size": bs, "precision": precision,
                                   "device": args.device, "threads": args.threads,
                                   "steps": steps128 * min(4, max(1, 128 // bs)), "warmup": warmup})
+    if not args.no_diffusion:  # one model whatever the variant; bf16 as lerobot-train runs it here (use_amp)
+        for bs in args.batch_sizes:
+            specs.append({"impl": "diffusion", "compile": False, "variant": "-", "batch_size": bs,
+                          "precision": "bf16", "device": args.device, "threads": args.threads,
+                          "steps": max(2, steps128 // 2), "warmup": 1})
 
     def key(sp):
         return (sp["impl"], sp["compile"], sp["variant"], sp["batch_size"], sp["precision"])
@@ -207,25 +229,31 @@ def main() -> None:
                 return r
         return None
 
+    def ratio(r, other):
+        return f"{r['samples_per_s'] / other['samples_per_s']:.2f}x" if other else "-"
+
+    names = {"ours": "PocketDP3 (ours)", "reference": "Reference",
+             "diffusion": "LeRobot DiffusionPolicy (defaults, horizon 16)"}
     rows = []
     for r in results:
         ref = find("reference", r["variant"], r["batch_size"], r["precision"])
         fp32 = find(r["impl"], r["variant"], r["batch_size"], "fp32", r["compile"])
-        name = ("PocketDP3 (ours)" if r["impl"] == "ours" else "Reference") + (" + compile" if r["compile"] else "")
-        rows.append([name, r["variant"], r["batch_size"], r["precision"], fmt(r["step"]["median_ms"]),
-                     fmt(r["samples_per_s"], 1), " / ".join(f"{x:.0f}" for x in r["samples_per_s_per_pass"]),
-                     f"{r['samples_per_s'] / ref['samples_per_s']:.2f}x",
-                     f"{r['samples_per_s'] / fp32['samples_per_s']:.2f}x", fmt(r["peak_mem_mb"], 0),
-                     fmt(r.get("ema_update_median_ms"))])
+        dp = find("diffusion", "-", r["batch_size"], r["precision"])
+        rows.append([names[r["impl"]] + (" + compile" if r["compile"] else ""), r["variant"], r["batch_size"],
+                     r["precision"], fmt(r["step"]["median_ms"]), fmt(r["samples_per_s"], 1),
+                     " / ".join(f"{x:.0f}" for x in r["samples_per_s_per_pass"]), ratio(r, ref), ratio(r, fp32),
+                     ratio(r, dp), fmt(r["peak_mem_mb"], 0), fmt(r.get("ema_update_median_ms"))])
     table = md_table(["Implementation", "Variant", "Batch", "Precision", "Step median (ms)", "Samples/s",
-                      "Samples/s per pass", "vs reference", "vs fp32", "Peak memory (MiB)", "EMA update (ms)"],
-                     rows)
+                      "Samples/s per pass", "vs reference", "vs fp32", "vs DiffusionPolicy", "Peak memory (MiB)",
+                      "EMA update (ms)"], rows)
     mem_kind = "CUDA max_memory_allocated delta" if args.device == "cuda" else "peak RSS delta"
     body = (f"{passes} pass(es) over all configurations in alternating order; per pass and configuration a "
             f"fresh process, {warmup} warm-up step(s), then {steps128} timed steps at batch 128 (more at smaller "
             "batches). Samples/s = batch / median step time over all passes. Memory: "
             f"{mem_kind} (max over passes). Synthetic normalised batches of MetaWorld shapes (2 obs steps x "
-            "512 points, horizon 16). PocketDP3's EMA update is timed apart and is not part of the step.\n\n"
+            "512 points, horizon 16). PocketDP3's EMA update is timed apart and is not part of the step. "
+            f"DiffusionPolicy: bf16 only, 1 warm-up step and {max(2, steps128 // 2)} timed steps per pass, "
+            "with a (2, 3, 128, 128) image per sample.\n\n"
             + table)
     write_results(args, "train_throughput", "Training throughput and peak memory", body, {"results": results},
                   machine)
