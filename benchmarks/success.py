@@ -130,6 +130,29 @@ def _steps_for(budget: str, sps: float, max_minutes: float | None) -> tuple[int,
     return asked, asked
 
 
+def summary_table(records: list[dict], tasks: list[str], budgets: list[str]) -> str:
+    """One row per policy, one column per budget and task: success % (steps trained), mean over seeds."""
+    columns = [(b, t) for b in budgets for t in tasks]
+    by_policy: dict[str, dict[tuple[str, str], list[dict]]] = {}
+    for r in records:
+        by_policy.setdefault(r["label"], {}).setdefault((r["budget"], r["task"]), []).append(r)
+    rows = []
+    for label, cells in by_policy.items():
+        row = [label]
+        for col in columns:
+            rs = cells.get(col)
+            if not rs:
+                row.append("not run")
+                continue
+            rate = statistics.mean(r["success"] for r in rs)
+            steps = "/".join(sorted({str(r["steps"]) for r in rs}))
+            short = "" if all(r["budget_reached"] for r in rs) else f" of {rs[0]['steps_asked']}"
+            row.append(f"{rate:.0f}% ({steps}{short} steps)")
+        rows.append(row)
+    headers = ["policy", *[f"{t.removesuffix('-v3')}, {b}" for b, t in columns]]
+    return "Success (lerobot-eval, % of episodes; steps trained in brackets):\n\n" + md_table(headers, rows)
+
+
 def main() -> None:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--tasks", default="button-press-topdown-v3,assembly-v3,coffee-button-v3")
@@ -227,6 +250,7 @@ def main() -> None:
         "checkpointing. A row that shares its step count with another budget's row is the same run."
     ) + ("\n\nTabled from the runs already in the work folder (`benchmarks/success_cpu.sh` has the calls that "
          "trained them); the same command without `--report-only` trains what is missing." if args.report_only else "")
+    body = summary_table(records, tasks, budgets) + "\n\n" + body
     write_results(args, "success", "Success side by side (lerobot-train + lerobot-eval)", body,
                   {"records": records}, machine)
 

@@ -68,5 +68,7 @@ def test_report_only_tables_cached_runs_and_marks_the_rest_not_run(tmp_path):
     table = (out / "success_t.md").read_text()
     row = "| assembly-v3 | PocketDP3-tiny (2 DDIM steps) | same episodes, no RGB column | 0.52M | minutes:5 | 0 | 800 |"
     assert row in table
-    assert table.count("not run") == 2  # tiny at 400 steps, and base (no calibration at all)
+    summary, detail = table.split("| task | policy |")
+    assert detail.count("not run") == 2  # tiny at 400 steps, and base (no calibration at all)
+    assert "| tiny | 95% (800 steps) | not run |" in summary  # one row per policy with a run, budgets x tasks
     assert "--budget minutes:5 steps:400" in data["command"]
