@@ -9,7 +9,7 @@ export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE ?= 1
 export WANDB_MODE ?= disabled
 
-.PHONY: demo test lint venv clean-demo
+.PHONY: demo test lint venv clean-demo bench bench-success
 
 venv:
 	@tools/bootstrap_venv.sh $(VENV)
@@ -19,6 +19,19 @@ demo: venv
 
 test: venv
 	$(BIN)/python -m pytest -q tests
+
+# Speed and size, each against its baseline in the same run (about 30 min on 2 CPU cores; DEVICE=cuda on a GPU).
+DEVICE ?= cpu
+bench: venv
+	$(BIN)/python -m benchmarks.params --device $(DEVICE)
+	$(BIN)/python -m benchmarks.latency --device $(DEVICE)
+	$(BIN)/python -m benchmarks.train_throughput --device $(DEVICE)
+	$(BIN)/python -m benchmarks.dataloading --device $(DEVICE)
+
+# Success side by side as run on the CPU (hours; resumable, reuses finished runs in outputs/bench_success).
+bench-success: venv
+	@PATH="$(abspath $(BIN)):$$PATH" PYTHON=$(abspath $(BIN))/python benchmarks/success_cpu.sh
+	$(BIN)/python -m benchmarks.plot_success
 
 lint: venv
 	$(BIN)/ruff check src tests benchmarks examples
