@@ -185,7 +185,7 @@ def main() -> None:
         for policy in policies:
             images = policy.startswith("diffusion") or args.pointcloud_policies_on_image_data
             suffix = "" if images else "_no_image"
-            calib = args.work / "runs" / task / policy / f"calibration{suffix}"
+            calib = args.work / "runs" / task / policy / f"calibration_bs{args.batch_size}{suffix}"
             if not (calib / "train.log").exists():
                 if args.report_only:
                     rows.append([task, LABELS[policy], "-", "-", ", ".join(budgets), "-", "-", "-", "-", "not run"])
@@ -198,8 +198,8 @@ def main() -> None:
             for budget in budgets:
                 steps, asked = _steps_for(budget, sps, args.max_minutes)
                 for seed in seeds:
-                    # Runs are keyed by what was trained, so two budgets that come to the same step count share one.
-                    run = args.work / "runs" / task / policy / f"steps{steps}_seed{seed}{suffix}"
+                    # Runs are keyed by what was trained (steps, batch, seed, data): budgets that come to it share one.
+                    run = args.work / "runs" / task / policy / f"steps{steps}_bs{args.batch_size}_seed{seed}{suffix}"
                     done = run / "record.json"
                     if not done.exists() and args.report_only:
                         rows.append([task, LABELS[policy], "-", f"{params / 1e6:.2f}M", budget, seed, steps,

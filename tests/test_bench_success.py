@@ -41,12 +41,12 @@ def test_seconds_per_step_skips_warm_up_and_a_slow_window(tmp_path):
 
 
 def _cached_run(work: Path, task: str, policy: str, steps: int, success: float) -> None:
-    calib = work / "runs" / task / policy / "calibration_no_image"
+    calib = work / "runs" / task / policy / "calibration_bs64_no_image"
     calib.mkdir(parents=True)
     (calib / "train.log").write_text(
         "num_learnable_params=523972\n"
         "step:10 updt_s:9.0 data_s:0.0\nstep:20 updt_s:0.375 data_s:0.0\nstep:30 updt_s:0.375 data_s:0.0\n")
-    run = work / "runs" / task / policy / f"steps{steps}_seed0_no_image"
+    run = work / "runs" / task / policy / f"steps{steps}_bs64_seed0_no_image"
     run.mkdir(parents=True)
     (run / "record.json").write_text(json.dumps({
         "task": task, "policy": policy, "label": policy, "dataset": "same episodes, no RGB column", "seed": 0,
@@ -59,7 +59,7 @@ def test_report_only_tables_cached_runs_and_marks_the_rest_not_run(tmp_path):
     _cached_run(work, "assembly-v3", "tiny", 800, 95.0)  # 5 min / 0.375 s = 800 steps
     cmd = [sys.executable, "-m", "benchmarks.success", "--report-only", "--work", str(work), "--out", str(out),
            "--tasks", "assembly-v3", "--policies", "tiny,base", "--budget", "minutes:5", "steps:400",
-           "--tag", "t"]
+           "--batch-size", "64", "--tag", "t"]
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-2000:]
     data = json.loads((out / "success_t.json").read_text())
