@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -86,8 +87,8 @@ def collect(task: str, work: Path, images: bool = True) -> Path:
 
 
 def train(policy: str, task: str, data: Path, steps: int, seed: int, batch: int, out: Path, log: Path,
-          eval_freq: int, eval_episodes: int) -> None:
-    cmd = [str(BIN / "lerobot-train"), *POLICY_ARGS[policy], "--policy.device=cpu", "--policy.push_to_hub=false",
+          eval_freq: int, eval_episodes: int, device: str = "cpu") -> None:
+    cmd = [str(BIN / "lerobot-train"), *POLICY_ARGS[policy], f"--policy.device={device}", "--policy.push_to_hub=false",
            f"--dataset.repo_id=local/mw-{task}", f"--dataset.root={data}", f"--steps={steps}",
            f"--batch_size={batch}", f"--save_freq={steps}", "--log_freq=10", "--num_workers=1", f"--seed={seed}",
            f"--output_dir={out}", "--wandb.enable=false"]
@@ -100,6 +101,11 @@ def train(policy: str, task: str, data: Path, steps: int, seed: int, batch: int,
     _run(cmd, log)
 
 
+def _finished(log: Path) -> bool:
+    """Whether a lerobot-train log is that of a run that got to its end."""
+    return log.exists() and "End of training" in log.read_text(errors="replace")
+
+
 def seconds_per_step(log: Path) -> float:
     """Median data + update seconds per step over the logged 10-step windows after the first (warm-up); the median
     so that one window slowed by something else on the machine does not set the budget."""
@@ -107,9 +113,10 @@ def seconds_per_step(log: Path) -> float:
     return statistics.median(rows[1:] or rows)
 
 
-def evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, log: Path, pixels: bool) -> dict:
+def evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, log: Path, pixels: bool,
+             device: str = "cpu") -> dict:
     """lerobot-eval; RGB is rendered only for policies that read images."""
-    _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu",
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", f"--policy.device={device}",
           "--env.type=metaworld_pointcloud", f"--env.task={task}", f"--env.use_pixels={str(pixels).lower()}",
           f"--eval.n_episodes={episodes}",
           f"--eval.batch_size={episodes}", "--eval.use_async_envs=false", f"--seed={seed}", f"--output_dir={out}"], log)
@@ -179,42 +186,46 @@ def main() -> None:
     unknown = [x for x in policies if x not in POLICY_ARGS]
     if unknown:
         p.error(f"unknown policies {unknown}; choose from {sorted(POLICY_ARGS)}")
-    machine = machine_info("cpu")
+    machine = machine_info(args.device)
+    on = "" if args.device == "cpu" else f"_{args.device}"  # CPU runs keep the names they were stored under
     rows, records = [], []
     for task in tasks:
         for policy in policies:
             images = policy.startswith("diffusion") or args.pointcloud_policies_on_image_data
             suffix = "" if images else "_no_image"
-            calib = args.work / "runs" / task / policy / f"calibration_bs{args.batch_size}{suffix}"
-            if not (calib / "train.log").exists():
+            calib = args.work / "runs" / task / policy / f"calibration{on}_bs{args.batch_size}{suffix}"
+            if not _finished(calib / "train.log"):
                 if args.report_only:
                     rows.append([task, LABELS[policy], "-", "-", ", ".join(budgets), "-", "-", "-", "-", "not run"])
                     continue
+                shutil.rmtree(calib, ignore_errors=True)  # what a stopped calibration left
                 data = collect(task, args.work, images=images)
                 train(policy, task, data, CALIBRATION_STEPS, 0, args.batch_size, calib / "run", calib / "train.log",
-                      0, 0)
+                      0, 0, args.device)
             sps = seconds_per_step(calib / "train.log")
             params = int(_PARAMS.search((calib / "train.log").read_text()).group(1))
             for budget in budgets:
                 steps, asked = _steps_for(budget, sps, args.max_minutes)
                 for seed in seeds:
                     # Runs are keyed by what was trained (steps, batch, seed, data): budgets that come to it share one.
-                    run = args.work / "runs" / task / policy / f"steps{steps}_bs{args.batch_size}_seed{seed}{suffix}"
+                    name = f"steps{steps}{on}_bs{args.batch_size}_seed{seed}{suffix}"
+                    run = args.work / "runs" / task / policy / name
                     done = run / "record.json"
                     if not done.exists() and args.report_only:
                         rows.append([task, LABELS[policy], "-", f"{params / 1e6:.2f}M", budget, seed, steps,
                                      f"{sps:.2f}", "-", "not run"])
                         continue
                     if not done.exists():
+                        shutil.rmtree(run, ignore_errors=True)  # what a stopped run left (record.json comes last)
                         data = collect(task, args.work, images=images)
                         t0 = time.time()
                         train(policy, task, data, steps, seed, args.batch_size, run / "train", run / "train.log",
-                              args.eval_freq, args.episodes)
+                              args.eval_freq, args.episodes, args.device)
                         train_min = (time.time() - t0) / 60
                         ckpt = run / "train" / "checkpoints" / "last" / "pretrained_model"
                         t1 = time.time()
                         overall = evaluate(ckpt, task, args.episodes, 1000, run / "eval", run / "eval.log",
-                                           pixels=policy.startswith("diffusion"))
+                                           pixels=policy.startswith("diffusion"), device=args.device)
                         run_record = {"task": task, "policy": policy, "label": LABELS[policy],
                                       "dataset": "with RGB" if images else "same episodes, no RGB column",
                                       "seed": seed, "steps": steps, "seconds_per_step": sps, "params": params,

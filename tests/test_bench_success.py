@@ -45,7 +45,8 @@ def _cached_run(work: Path, task: str, policy: str, steps: int, success: float) 
     calib.mkdir(parents=True)
     (calib / "train.log").write_text(
         "num_learnable_params=523972\n"
-        "step:10 updt_s:9.0 data_s:0.0\nstep:20 updt_s:0.375 data_s:0.0\nstep:30 updt_s:0.375 data_s:0.0\n")
+        "step:10 updt_s:9.0 data_s:0.0\nstep:20 updt_s:0.375 data_s:0.0\nstep:30 updt_s:0.375 data_s:0.0\n"
+        "End of training\n")
     run = work / "runs" / task / policy / f"steps{steps}_bs64_seed0_no_image"
     run.mkdir(parents=True)
     (run / "record.json").write_text(json.dumps({
@@ -57,6 +58,9 @@ def _cached_run(work: Path, task: str, policy: str, steps: int, success: float) 
 def test_report_only_tables_cached_runs_and_marks_the_rest_not_run(tmp_path):
     work, out = tmp_path / "work", tmp_path / "out"
     _cached_run(work, "assembly-v3", "tiny", 800, 95.0)  # 5 min / 0.375 s = 800 steps
+    stopped = work / "runs" / "assembly-v3" / "base" / "calibration_bs64_no_image"  # a calibration cut short
+    stopped.mkdir(parents=True)
+    (stopped / "train.log").write_text("num_learnable_params=1728900\nTraining:   3%|")
     cmd = [sys.executable, "-m", "benchmarks.success", "--report-only", "--work", str(work), "--out", str(out),
            "--tasks", "assembly-v3", "--policies", "tiny,base", "--budget", "minutes:5", "steps:400",
            "--batch-size", "64", "--tag", "t"]
@@ -69,6 +73,6 @@ def test_report_only_tables_cached_runs_and_marks_the_rest_not_run(tmp_path):
     row = "| assembly-v3 | PocketDP3-tiny (2 DDIM steps) | same episodes, no RGB column | 0.52M | minutes:5 | 0 | 800 |"
     assert row in table
     summary, detail = table.split("| task | policy |")
-    assert detail.count("not run") == 2  # tiny at 400 steps, and base (no calibration at all)
+    assert detail.count("not run") == 2  # tiny at 400 steps, and base (its calibration did not finish)
     assert "| tiny | 95% (800 steps) | not run |" in summary  # one row per policy with a run, budgets x tasks
     assert "--budget minutes:5 steps:400" in data["command"]
