@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# The success side by side as it was run on the 2-core CPU (benchmarks/results/success_cpu_3tasks.md).
+# The success side by side on the 2-core CPU (benchmarks/results/success_cpu_3tasks.md). The committed table has
+# every cell of the first two calls; the third (DiffusionPolicy with its network defaults, about 18 CPU minutes
+# a task) was run for the tasks the table shows, and the rest say "not run".
 # One heavy job at a time; each call reuses the runs already in outputs/bench_success, so the calls can be made
 # in any order, stopped and resumed. The last call only tables what is there.
 #   bash benchmarks/success_cpu.sh
