@@ -5,8 +5,9 @@
 DP3's protocol: MetaWorld's scripted expert (``metaworld.policies``) acts for ``--max-steps`` (200)
 steps from a seeded reset; the episode is kept only if the task was solved on at least
 ``--min-success-steps`` (5) of them, otherwise the next seed is tried, up to ``--max-retries``
-failed episodes in all. Seeds run ``--seed-start``, ``--seed-start + 1``, ... and the kept and the
-rejected seeds are written to ``meta/pocketdp3_collection.json`` inside the dataset.
+failed episodes in all. Seeds run ``--seed-start``, ``--seed-start + 1``, ... in the *demo* scene stream
+(:mod:`lerobot_pocketdp3.envs.scenes`), which no evaluation env can reach, and the kept and the rejected seeds
+are written to ``meta/pocketdp3_collection.json`` inside the dataset.
 
 Dataset features (all frames of an episode; the recorded action is the expert's, clipped to the
 action space as the env applies it):
@@ -53,6 +54,7 @@ from lerobot_pocketdp3.envs.metaworld import (
     MetaWorldPointCloudEnv,
 )
 from lerobot_pocketdp3.envs.metaworld_tasks import get_task
+from lerobot_pocketdp3.envs.scenes import DEMO_STREAM
 
 __all__ = [
     "COLLECTION_INFO_FILE",
@@ -198,6 +200,7 @@ def _make_env(config: CollectConfig) -> MetaWorldPointCloudEnv:
         episode_length=config.max_steps,
         use_pixels=config.include_image,
         terminate_on_success=False,
+        scene_stream=DEMO_STREAM,
     )
 
 
@@ -290,6 +293,7 @@ def collect(config: CollectConfig) -> CollectResult:
         info = {
             "task": task,
             "repo_id": config.repo_id,
+            "scene_stream": DEMO_STREAM,
             "episode_seeds": result.seeds,
             "rejected_seeds": failed,
             "success_steps": result.success_steps,

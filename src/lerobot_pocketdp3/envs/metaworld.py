@@ -10,7 +10,9 @@ Observation dict (one env; a vector env adds a leading batch axis):
 
 Actions are (4,) in [-1, 1]. Episodes are truncated after ``episode_length`` (200) steps and, by
 default, terminated at the first successful step; ``info["is_success"]`` is that step's success.
-``reset(seed=s)`` fixes object and goal placement: the same seed gives the same scene.
+``reset(seed=s)`` fixes object and goal placement: the same seed gives the same scene. Seeds go through
+:func:`lerobot_pocketdp3.envs.scenes.scene_seed`: envs built by LeRobot (``EnvConfig``) draw evaluation
+scenes, the collector draws demonstration scenes, and the two never meet.
 
 The simulator and its renderer are built on the first ``reset()``, so the env object is cheap to
 create and pickles into LeRobot's async (forkserver) vector envs. ``MUJOCO_GL`` defaults to ``egl``
@@ -39,6 +41,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
 
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task  # noqa: E402
+from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, scene_seed  # noqa: E402
 from lerobot_pocketdp3.pointcloud import (  # noqa: E402
     DEFAULT_MIN_POINTS,
     CameraIntrinsics,
@@ -195,9 +198,11 @@ class MetaWorldPointCloudEnv(gym.Env):
         terminate_on_success: bool = True,
         fast_render: bool = True,
         render_mode: str | None = "rgb_array",
+        scene_stream: SceneStream = EVAL_STREAM,
     ) -> None:
         super().__init__()
         self.row = get_task(task)
+        scene_seed(0, scene_stream)  # validates the stream name
         for name, value in (("n_points", n_points), ("image_size", image_size)):
             if value <= 0:
                 raise ValueError(f"{name} must be positive, got {value}")
@@ -215,6 +220,7 @@ class MetaWorldPointCloudEnv(gym.Env):
         self.terminate_on_success = terminate_on_success
         self.fast_render = fast_render
         self.render_mode = render_mode
+        self.scene_stream = scene_stream
 
         obs = {
             "pointcloud": spaces.Box(-np.inf, np.inf, shape=(n_points, 3), dtype=np.float32),
@@ -258,7 +264,8 @@ class MetaWorldPointCloudEnv(gym.Env):
         super().reset(seed=seed)
         sim = self._ensure_sim()
         if seed is not None:
-            sim.env.seed(int(seed))  # MetaWorld's reset ignores its seed argument
+            # MetaWorld's reset ignores its seed argument; the stream keeps demo and eval scenes apart.
+            sim.env.seed(scene_seed(seed, self.scene_stream))
         self._raw_obs, _ = sim.env.reset()
         sim._mujoco.mj_forward(sim.env.model, sim.env.data)  # some tasks move bodies in reset
         self._steps = 0
