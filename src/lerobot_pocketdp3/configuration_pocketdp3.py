@@ -13,6 +13,12 @@ OBS_POINTCLOUD = "observation.pointcloud"
 # Hidden size of the Diffusion Mixer for each named variant (paper, Tab. "detailed configuration").
 VARIANT_HIDDEN_SIZE: dict[str, int] = {"tiny": 64, "base": 128}
 
+DENOISERS = ("mixer", "mlp", "unet")
+# The ablation denoisers sized to each variant's parameter budget (paper, Tab. "Ablation on design choices": base
+# only; counts with Adroit shapes in lerobot_pocketdp3.denoisers). Vanilla-MLP: hidden size; Vanilla-UNet: widths.
+MLP_HIDDEN_SIZE: dict[str, int] = {"tiny": 99, "base": 197}
+UNET_DOWN_DIMS: dict[str, tuple[int, ...]] = {"tiny": (16, 32, 64), "base": (32, 64, 128)}
+
 _SCHEDULE_NAMES = ("squaredcos_cap_v2", "linear", "scaled_linear")
 
 
@@ -42,10 +48,20 @@ class PocketDP3Config(PreTrainedConfig):
         pointnet_hidden_dims: Widths of the per-point MLP of the point-cloud encoder.
         encoder_output_dim: Output size of the point-cloud encoder after max-pooling and projection.
         state_mlp_dims: Widths of the state MLP; the last one is its output size.
-        hidden_size: Width of the Diffusion Mixer tokens. None takes it from `variant`.
-        num_blocks: Number of DiM blocks (K in the paper).
+        denoiser: "mixer" (the Diffusion Mixer, PocketDP3 itself), or one of the paper's ablation denoisers at the
+            same parameter budget: "mlp" (Vanilla-MLP: channel MLPs with FiLM, no residuals, no temporal mixing)
+            or "unet" (Vanilla-UNet: DP3's conditional 1-D U-Net with narrower channels). See
+            `lerobot_pocketdp3.denoisers`.
+        hidden_size: Width of the denoiser's tokens ("mixer" and "mlp"). None takes it from `variant` (and, for
+            "mlp", from the parameter budget of `variant`). Must stay None with "unet".
+        num_blocks: Number of DiM blocks (K in the paper); of FiLM blocks with "mlp"; not read by "unet".
         mlp_ratio: Expansion ratio of the channel and modulation MLPs (the temporal MLP expands the
-            horizon by the same ratio).
+            horizon by the same ratio); not read by "unet".
+        unet_down_dims: Channel widths of the U-Net levels ("unet" only; None takes them from `variant`). Must
+            stay None with the other denoisers.
+        unet_kernel_size: Convolution kernel size of the U-Net ("unet" only; DP3: 5).
+        unet_n_groups: GroupNorm groups of the U-Net ("unet" only; DP3: 8).
+        unet_timestep_embed_dim: Timestep embedding size of the U-Net ("unet" only; DP3: 128).
         timestep_embed_dim: Size of the sinusoidal diffusion-timestep embedding.
         num_train_timesteps: Number of diffusion steps of the forward process.
         num_inference_steps: Number of DDIM steps at inference; can be changed on a trained policy.
@@ -91,11 +107,16 @@ class PocketDP3Config(PreTrainedConfig):
     encoder_output_dim: int = 64
     state_mlp_dims: tuple[int, ...] = (64, 64)
 
-    # Diffusion Mixer.
+    # Denoiser: the Diffusion Mixer, or an ablation baseline.
+    denoiser: Literal["mixer", "mlp", "unet"] = "mixer"
     hidden_size: int | None = None
     num_blocks: int = 4
     mlp_ratio: int = 4
     timestep_embed_dim: int = 64
+    unet_down_dims: tuple[int, ...] | None = None
+    unet_kernel_size: int = 5
+    unet_n_groups: int = 8
+    unet_timestep_embed_dim: int = 128
 
     # DDIM noise scheduler.
     num_train_timesteps: int = 100
@@ -129,8 +150,21 @@ class PocketDP3Config(PreTrainedConfig):
         super().__post_init__()
         if self.variant not in VARIANT_HIDDEN_SIZE:
             raise ValueError(f"`variant` must be one of {list(VARIANT_HIDDEN_SIZE)}, got {self.variant=}")
-        if self.hidden_size is None:
-            self.hidden_size = VARIANT_HIDDEN_SIZE[self.variant]
+        if self.denoiser not in DENOISERS:
+            raise ValueError(f"`denoiser` must be one of {DENOISERS}, got {self.denoiser=}")
+        if self.denoiser == "unet":
+            if self.hidden_size is not None:
+                raise ValueError(f"`hidden_size` is not read by the U-Net denoiser (its widths are `unet_down_dims`), "
+                                 f"got {self.hidden_size=}")
+            self.unet_down_dims = tuple(self.unet_down_dims or UNET_DOWN_DIMS[self.variant])
+            self._check_unet()
+        else:
+            if self.unet_down_dims is not None:
+                raise ValueError(f"`unet_down_dims` is read only with `denoiser='unet'`, got {self.denoiser=}, "
+                                 f"{self.unet_down_dims=}")
+            if self.hidden_size is None:
+                table = MLP_HIDDEN_SIZE if self.denoiser == "mlp" else VARIANT_HIDDEN_SIZE
+                self.hidden_size = table[self.variant]
         self.pointnet_hidden_dims = tuple(self.pointnet_hidden_dims)
         self.state_mlp_dims = tuple(self.state_mlp_dims)
         self.optimizer_betas = tuple(self.optimizer_betas)
@@ -139,7 +173,7 @@ class PocketDP3Config(PreTrainedConfig):
             "n_obs_steps": self.n_obs_steps,
             "horizon": self.horizon,
             "n_action_steps": self.n_action_steps,
-            "hidden_size": self.hidden_size,
+            "hidden_size": self.hidden_size if self.denoiser != "unet" else 1,
             "num_blocks": self.num_blocks,
             "mlp_ratio": self.mlp_ratio,
             "timestep_embed_dim": self.timestep_embed_dim,
@@ -175,6 +209,19 @@ class PocketDP3Config(PreTrainedConfig):
                              f"{self.ema_max_decay=}, {self.ema_power=}")
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = max(self.horizon - self.n_action_steps - self.n_obs_steps + 1, 0)
+
+    def _check_unet(self) -> None:
+        dims = self.unet_down_dims
+        if len(dims) < 1 or any(int(d) <= 0 or int(d) % self.unet_n_groups for d in dims):
+            raise ValueError(f"`unet_down_dims` must be positive widths divisible by `unet_n_groups`="
+                             f"{self.unet_n_groups}, got {self.unet_down_dims=}")
+        factor = 2 ** (len(dims) - 1)
+        if self.horizon % factor:
+            raise ValueError(f"the U-Net halves the horizon {len(dims) - 1} time(s): `horizon` must be divisible by "
+                             f"{factor}, got {self.horizon=}")
+        if self.unet_kernel_size % 2 == 0 or self.unet_timestep_embed_dim % 2:
+            raise ValueError(f"`unet_kernel_size` must be odd and `unet_timestep_embed_dim` even, got "
+                             f"{self.unet_kernel_size=}, {self.unet_timestep_embed_dim=}")
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(

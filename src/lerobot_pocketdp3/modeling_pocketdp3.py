@@ -189,14 +189,27 @@ def make_noise_scheduler(config: PocketDP3Config) -> DDIMScheduler:
     )
 
 
+def make_denoiser(config: PocketDP3Config, action_dim: int, cond_dim: int) -> nn.Module:
+    """The denoiser `config.denoiser` names: (B, H, A), (B,), (B, G) -> (B, H, A)."""
+    if config.denoiser == "mixer":
+        return DiffusionMixer(config, action_dim, cond_dim)
+    from .denoisers import ConditionalUNet1D, VanillaMLPDenoiser
+
+    if config.denoiser == "mlp":
+        return VanillaMLPDenoiser(action_dim, cond_dim, config.hidden_size, config.num_blocks, config.mlp_ratio,
+                                  config.timestep_embed_dim)
+    return ConditionalUNet1D(action_dim, cond_dim, config.unet_down_dims, config.unet_kernel_size,
+                             config.unet_n_groups, config.unet_timestep_embed_dim)
+
+
 class PocketDP3Model(nn.Module):
-    """The trainable network: ObservationEncoder and DiffusionMixer."""
+    """The trainable network: ObservationEncoder and the denoiser (DiffusionMixer by default, `mixer`)."""
 
     def __init__(self, config: PocketDP3Config):
         super().__init__()
         self.config = config
         self.obs_encoder = ObservationEncoder(config)
-        self.mixer = DiffusionMixer(config, config.action_feature.shape[0], self.obs_encoder.output_dim)
+        self.mixer = make_denoiser(config, config.action_feature.shape[0], self.obs_encoder.output_dim)
 
     def encode(self, batch: dict[str, Tensor]) -> Tensor:
         """pointcloud (B, T, N, C), state (B, T, S) -> condition (B, G)."""
