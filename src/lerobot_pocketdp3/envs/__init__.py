@@ -1,13 +1,18 @@
 """Simulated environments with point-cloud observations.
 
-Importing this package registers ``metaworld_pointcloud`` as a LeRobot env type; MuJoCo and
-MetaWorld themselves are imported only when an env first resets.
+Importing this package registers ``metaworld_pointcloud`` and ``adroit_pointcloud`` as LeRobot env types;
+MuJoCo, MetaWorld and gymnasium-robotics themselves are imported only when an env first resets.
 """
 
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
+from lerobot_pocketdp3.envs.adroit import (  # noqa: E402
+    AdroitPointCloudEnv,
+    AdroitPointCloudEnvConfig,
+    AdroitPointCloudEnvFactory,
+)
 from lerobot_pocketdp3.envs.metaworld import (  # noqa: E402
     MetaWorldPointCloudEnv,
     MetaWorldPointCloudEnvConfig,
@@ -18,6 +23,9 @@ from lerobot_pocketdp3.envs.metaworld_tasks import TASKS, MetaWorldTask, get_tas
 
 __all__ = [
     "TASKS",
+    "AdroitPointCloudEnv",
+    "AdroitPointCloudEnvConfig",
+    "AdroitPointCloudEnvFactory",
     "MetaWorldPointCloudEnv",
     "MetaWorldPointCloudEnvConfig",
     "MetaWorldPointCloudEnvFactory",

@@ -1,0 +1,467 @@
+"""Adroit (door, hammer, pen) with DP3 point-cloud observations, as a gymnasium env and a LeRobot ``EnvConfig``.
+
+Built on gymnasium-robotics' ``AdroitHand*-v1`` envs (the ``adroit`` extra: ``pip install
+'lerobot_policy_pocketdp3[adroit]'``). Observation dict (one env; a vector env adds a leading batch axis):
+
+* ``pointcloud``: (N, 3) float32 world-frame points, N = ``n_points`` (512), from the task's depth camera
+  (``mujoco.Renderer`` depth in metres) through :mod:`lerobot_pocketdp3.pointcloud`, cropped to the task's box;
+* ``agent_pos``: (24,) float32, DP3's hand joints (a slice of ``qpos``, per task);
+* ``pixels``: (H, W, 3) uint8 RGB from the same camera, present when ``use_pixels`` (off by default).
+
+Actions are (28,) door, (26,) hammer, (24,) pen, in [-1, 1]; each env step applies the action for the task's
+``action_repeat`` (2) simulator steps. Episodes are truncated after the task's length (door and hammer 100, pen 50
+env steps) and never end early; ``info["is_success"]`` is DP3's rule, the goal test at the final step (False
+before it), and ``info["success_steps"]`` counts the simulator steps on which the goal held so far.
+``reset(seed=s)`` fixes the scene (door, nail board or pen-target placement); seeds go through
+:func:`lerobot_pocketdp3.envs.scenes.scene_seed`, so LeRobot-built envs draw evaluation scenes and the collector
+demonstration scenes. The task table (cameras, boxes, protocol and where it departs from DP3) is
+:mod:`lerobot_pocketdp3.envs.adroit_tasks`.
+
+Door and hammer need DP3's ``top`` camera, which gymnasium-robotics' XMLs lack: the task's XML is compiled a second
+time through ``mujoco.MjSpec`` with that camera added, and each frame the simulator's pose and its per-episode
+model changes (body, geom and site placement) are copied into that render-only model before rendering.
+
+The simulator and renderer are built on the first ``reset()``, so the env object is cheap and pickles into
+LeRobot's async (forkserver) vector envs. With LeRobot: ``--env.type=adroit_pointcloud --env.task=door``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+
+from dataclasses import dataclass, field  # noqa: E402
+from typing import Any  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.envs.configs import EnvConfig  # noqa: E402
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
+
+from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
+from lerobot_pocketdp3.envs.adroit_tasks import AdroitTask, get_task  # noqa: E402
+from lerobot_pocketdp3.envs.metaworld import (  # noqa: E402
+    _FAST_RENDER_OFF_FLAGS,
+    RenderingUnavailableError,
+    _rendering_error,
+)
+from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, scene_seed  # noqa: E402
+from lerobot_pocketdp3.pointcloud import (  # noqa: E402
+    DEFAULT_MIN_POINTS,
+    CameraIntrinsics,
+    CameraPose,
+    camera_rays,
+    crop_to_box,
+    depth_to_world_points,
+    sample_fixed_size,
+)
+
+__all__ = [
+    "ADROIT_EXTRA_HINT",
+    "CONTROL_FPS",
+    "STATE_DIM",
+    "AdroitPointCloudEnv",
+    "AdroitPointCloudEnvConfig",
+    "AdroitPointCloudEnvFactory",
+    "RenderingUnavailableError",
+    "require_gymnasium_robotics",
+]
+
+logger = logging.getLogger(__name__)
+
+STATE_DIM = 24
+CONTROL_FPS = 50
+"""Env steps per second: 2 (action repeat) x 5 MuJoCo steps of 2 ms = 20 ms per env step."""
+ADROIT_EXTRA_HINT = "install the adroit extra: pip install 'lerobot_policy_pocketdp3[adroit]' (gymnasium-robotics)"
+
+
+def require_gymnasium_robotics() -> None:
+    """Raise :class:`ImportError` naming the extra to install when gymnasium-robotics is missing (cheap check)."""
+    import importlib.util
+
+    if importlib.util.find_spec("gymnasium_robotics") is None:
+        raise ImportError(f"the adroit_pointcloud env needs gymnasium-robotics, which is not installed; {ADROIT_EXTRA_HINT}")
+
+
+class _AdroitSimulation:
+    """The gymnasium-robotics env, the render-only model with the task's camera, and the point-cloud stages."""
+
+    def __init__(self, row: AdroitTask, n_points: int, image_size: int, fast_render: bool) -> None:
+        try:
+            import mujoco
+        except Exception as err:  # an EGL/OSMesa problem surfaces at import time
+            raise _rendering_error(err) from err
+        try:
+            import gymnasium_robotics
+        except ImportError as err:
+            raise ImportError(f"the adroit_pointcloud env needs gymnasium-robotics ({err}); {ADROIT_EXTRA_HINT}") from err
+
+        self._mujoco = mujoco
+        self.row = row
+        self.n_points = n_points
+        self.fast_render = fast_render
+        gym.register_envs(gymnasium_robotics)
+        # The bare env: our step limit and seeding are the only ones.
+        self.env = gym.make(row.gym_id, disable_env_checker=True).unwrapped
+        model = self.env.model
+        if model.nu != row.action_dim:
+            raise RuntimeError(f"task {row.name}: {row.gym_id} has {model.nu} actuators, the table says {row.action_dim}")
+
+        # The render-only model: the same XML, with the task's camera added or moved.
+        spec = mujoco.MjSpec.from_file(self.env.fullpath)
+        cam = row.camera
+        found = [c for c in spec.cameras if c.name == cam.name]
+        camera = found[0] if found else spec.worldbody.add_camera()
+        camera.name = cam.name
+        camera.pos = cam.position
+        camera.quat = cam.quat
+        self.render_model = spec.compile()
+        for attr in ("nbody", "ngeom", "nsite", "nq", "nmocap"):
+            if getattr(self.render_model, attr) != getattr(model, attr):
+                raise RuntimeError(f"task {row.name}: the render model differs from the simulator's in {attr}")
+        self.render_data = mujoco.MjData(self.render_model)
+        if fast_render:
+            self.render_model.vis.quality.offsamples = 0  # no multisampling: several times faster on llvmpipe
+        self.cam_id = mujoco.mj_name2id(self.render_model, mujoco.mjtObj.mjOBJ_CAMERA, cam.name)
+        fovy = float(self.render_model.cam_fovy[self.cam_id])
+        self.intrinsics = CameraIntrinsics.from_fovy(fovy, width=image_size, height=image_size)
+        self.rays = camera_rays(self.intrinsics)
+        try:
+            self.renderer = mujoco.Renderer(self.render_model, height=image_size, width=image_size)
+        except Exception as err:
+            raise _rendering_error(err) from err
+        start, stop = row.qpos_slice
+        self.state_index = np.arange(model.nq)[start:stop]
+        if len(self.state_index) != STATE_DIM:
+            raise RuntimeError(f"task {row.name}: qpos[{start}:{stop}] has {len(self.state_index)} values, not 24")
+
+    def _sync(self) -> None:
+        """Copy the simulator's pose and per-episode placements into the render model; forward kinematics."""
+        m, d = self.env.model, self.env.data
+        rm, rd = self.render_model, self.render_data
+        for name in ("body_pos", "body_quat", "geom_pos", "geom_quat", "site_pos", "site_quat"):
+            getattr(rm, name)[:] = getattr(m, name)
+        rd.qpos[:] = d.qpos
+        rd.mocap_pos[:] = d.mocap_pos
+        rd.mocap_quat[:] = d.mocap_quat
+        self._mujoco.mj_kinematics(rm, rd)
+        self._mujoco.mj_camlight(rm, rd)
+
+    def render(self, rgb: bool, depth: bool = True) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """RGB (H, W, 3) uint8 and metric depth (H, W) float32 of the current state, as asked."""
+        self._sync()
+        r = self.renderer
+        r.update_scene(self.render_data, camera=self.cam_id)
+        if self.fast_render:
+            for flag in _FAST_RENDER_OFF_FLAGS:
+                r.scene.flags[getattr(self._mujoco.mjtRndFlag, flag)] = False
+        image = r.render().copy() if rgb else None
+        depth_image = None
+        if depth:
+            r.enable_depth_rendering()
+            try:
+                depth_image = r.render().copy()
+            finally:
+                r.disable_depth_rendering()
+        return image, depth_image
+
+    def pointcloud(self, depth: np.ndarray) -> np.ndarray:
+        """(H, W) depth -> (n_points, 3) float32."""
+        rd = self.render_data
+        pose = CameraPose.from_arrays(rd.cam_xpos[self.cam_id], rd.cam_xmat[self.cam_id])
+        points = depth_to_world_points(depth, self.intrinsics, pose, self.rays)
+        cropped = crop_to_box(points, self.row.box)
+        try:
+            return sample_fixed_size(cropped, self.n_points, min_points=DEFAULT_MIN_POINTS, box=self.row.box)
+        except ValueError as err:
+            raise ValueError(f"Adroit task {self.row.name}, camera {self.row.camera.name}: {err}") from err
+
+    def agent_pos(self) -> np.ndarray:
+        return self.env.data.qpos[self.state_index].astype(np.float32)
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.env.close()
+
+
+class AdroitPointCloudEnv(gym.Env):
+    """One Adroit task with DP3 observations (see the module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
+    fps = CONTROL_FPS
+    robot_type = "adroit_hand"
+
+    def __init__(
+        self,
+        task: str = "door",
+        *,
+        n_points: int = 512,
+        image_size: int = 128,
+        episode_length: int | None = None,
+        use_pixels: bool = False,
+        fast_render: bool = True,
+        render_mode: str | None = "rgb_array",
+        scene_stream: SceneStream = EVAL_STREAM,
+    ) -> None:
+        super().__init__()
+        self.row = get_task(task)
+        require_gymnasium_robotics()
+        scene_seed(0, scene_stream)  # validates the stream name
+        for name, value in (("n_points", n_points), ("image_size", image_size)):
+            if value <= 0:
+                raise ValueError(f"{name} must be positive, got {value}")
+        episode_length = self.row.episode_length if episode_length is None else episode_length
+        if episode_length <= 0:
+            raise ValueError(f"episode_length must be positive, got {episode_length}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
+        self.task = self.row.name
+        self.task_description = f"adroit-{self.row.name}"
+        self.n_points = n_points
+        self.image_size = image_size
+        self.episode_length = episode_length
+        self._max_episode_steps = episode_length  # read by lerobot-eval
+        self.use_pixels = use_pixels
+        self.fast_render = fast_render
+        self.render_mode = render_mode
+        self.scene_stream = scene_stream
+        self.action_dim = self.row.action_dim
+
+        obs = {
+            "pointcloud": spaces.Box(-np.inf, np.inf, shape=(n_points, 3), dtype=np.float32),
+            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float32),
+        }
+        if use_pixels:
+            obs["pixels"] = spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
+        self.observation_space = spaces.Dict(obs)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.action_dim,), dtype=np.float32)
+
+        self._sim: _AdroitSimulation | None = None
+        self._raw_obs: np.ndarray | None = None
+        self._last_rgb: np.ndarray | None = None
+        self._steps = 0
+        self._success_steps = 0
+        self._needs_reset = True
+
+    # -- pickling: the simulator is rebuilt lazily in the new process ------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.update(_sim=None, _raw_obs=None, _last_rgb=None, _needs_reset=True)
+        return state
+
+    def _ensure_sim(self) -> _AdroitSimulation:
+        if self._sim is None:
+            self._sim = _AdroitSimulation(self.row, self.n_points, self.image_size, self.fast_render)
+        return self._sim
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        sim = self._ensure_sim()
+        rgb, depth = sim.render(rgb=self.use_pixels)
+        obs = {"pointcloud": sim.pointcloud(depth), "agent_pos": sim.agent_pos()}
+        if rgb is not None:
+            obs["pixels"] = rgb
+        self._last_rgb = rgb
+        return obs
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        super().reset(seed=seed)
+        sim = self._ensure_sim()
+        # The stream keeps demonstration and evaluation scenes apart.
+        sim_seed = None if seed is None else scene_seed(seed, self.scene_stream)
+        self._raw_obs, _ = sim.env.reset(seed=sim_seed)
+        self._steps = 0
+        self._success_steps = 0
+        self._needs_reset = False
+        return self._observe(), {"is_success": False, "success_steps": 0}
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._needs_reset or self._sim is None:
+            raise RuntimeError(f"adroit-{self.task}: call reset() before step() (and after an episode ends)")
+        act = np.asarray(action, dtype=np.float64).reshape(-1)
+        if act.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {np.shape(action)}")
+        if not np.all(np.isfinite(act)):
+            raise ValueError(f"action must be finite, got {act.tolist()}")
+        act = np.clip(act, -1.0, 1.0)
+        reward = 0.0
+        goal = False
+        for _ in range(self.row.action_repeat):
+            raw_obs, r, _, _, sim_info = self._sim.env.step(act)
+            reward += float(r)
+            goal = bool(sim_info.get("success", False))
+            self._success_steps += int(goal)
+        self._raw_obs = raw_obs
+        self._steps += 1
+        truncated = self._steps >= self.episode_length
+        self._needs_reset = truncated
+        # DP3 scores the goal at the end of the episode.
+        info = {"is_success": goal and truncated, "goal_achieved": goal, "success_steps": self._success_steps}
+        return self._observe(), reward, False, truncated, info
+
+    def render(self) -> np.ndarray:
+        """The current RGB frame, (H, W, 3) uint8 (rendered on demand when ``use_pixels`` is off)."""
+        if self._last_rgb is not None:
+            return self._last_rgb
+        rgb, _ = self._ensure_sim().render(rgb=True, depth=False)
+        return rgb
+
+    # -- for the expert (demo collection) ----------------------------------------------------------
+    @property
+    def expert_observation(self) -> np.ndarray:
+        """gymnasium-robotics' own observation vector (door 39, hammer 46, pen 45), as the DAPG expert reads it."""
+        if self._raw_obs is None:
+            raise RuntimeError(f"adroit-{self.task}: call reset() first")
+        return self._raw_obs
+
+    def make_expert(self) -> Any:
+        """The task's DAPG expert (deterministic: mean action, clipped), loaded without pickle."""
+        from lerobot_pocketdp3.experts import ADROIT_EXPERT_DIR, load_dapg_expert
+
+        return load_dapg_expert(ADROIT_EXPERT_DIR / self.row.expert_file)
+
+    def dataset_features(self, include_image: bool = True) -> dict[str, dict]:
+        """The LeRobotDataset feature spec of this env's demonstrations."""
+        features = {
+            OBS_POINTCLOUD: {"dtype": "float32", "shape": (self.n_points, 3), "names": ["points", "xyz"]},
+            OBS_STATE: {
+                "dtype": "float32",
+                "shape": (STATE_DIM,),
+                "names": [f"hand_joint_{i}" for i in range(STATE_DIM)],
+            },
+            OBS_IMAGE: {
+                "dtype": "image",
+                "shape": (self.image_size, self.image_size, 3),
+                "names": ["height", "width", "channels"],
+            },
+            ACTION: {"dtype": "float32", "shape": (self.action_dim,), "names": [f"a{i}" for i in range(self.action_dim)]},
+        }
+        if not include_image:
+            del features[OBS_IMAGE]
+        return features
+
+    def close(self) -> None:
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+
+
+@dataclass(frozen=True)
+class AdroitPointCloudEnvFactory:
+    """Picklable env factory for vector envs: builds one env, frozen after its episode ends (LeRobot's
+    ``FreezeAfterEpisodeEnd``, so a finished sub-env stops simulating and rendering)."""
+
+    task: str
+    kwargs: tuple[tuple[str, Any], ...] = ()
+    freeze_after_episode_end: bool = True
+
+    def __call__(self) -> gym.Env:
+        env: gym.Env = AdroitPointCloudEnv(self.task, **dict(self.kwargs))
+        if self.freeze_after_episode_end:
+            from lerobot.envs.utils import FreezeAfterEpisodeEnd
+
+            env = FreezeAfterEpisodeEnd(env)
+        return env
+
+
+@EnvConfig.register_subclass("adroit_pointcloud")
+@dataclass
+class AdroitPointCloudEnvConfig(EnvConfig):
+    """``--env.type=adroit_pointcloud``: Adroit door / hammer / pen with DP3 point clouds.
+
+    Args:
+        task: ``door``, ``hammer`` or ``pen`` (``adroit-door`` also works), or a comma-separated list of tasks
+            with the same action size (one vector env per task).
+        episode_length: env steps per episode; 0 takes the task's (door, hammer 100; pen 50).
+        n_points: points per cloud.
+        image_size: depth (and RGB) image side in pixels.
+        use_pixels: also return ``pixels`` (RGB) for image policies.
+        fast_render: no multisampling, shadows or reflections (depth is unchanged).
+    """
+
+    task: str = "door"
+    fps: int = CONTROL_FPS
+    episode_length: int = 0
+    n_points: int = 512
+    image_size: int = 128
+    use_pixels: bool = False
+    fast_render: bool = True
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {
+            ACTION: ACTION,
+            "pointcloud": OBS_POINTCLOUD,
+            "agent_pos": OBS_STATE,
+            "pixels": OBS_IMAGE,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        rows = [get_task(name) for name in self.tasks]
+        require_gymnasium_robotics()
+        action_dims = {row.action_dim for row in rows}
+        if len(action_dims) != 1:
+            raise ValueError(
+                f"env.task={self.task!r} mixes action sizes {sorted(action_dims)}; "
+                "one lerobot run evaluates tasks of one action size (run one task at a time)"
+            )
+        if self.episode_length < 0:
+            raise ValueError(f"env.episode_length must be >= 0 (0: the task's own), got {self.episode_length}")
+        for name in ("n_points", "image_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"env.{name} must be positive, got {getattr(self, name)}")
+        self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(action_dims.pop(),))
+        # FeatureType has no point-cloud member; LeRobot's dataset code also types it STATE.
+        self.features["pointcloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 3))
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))
+        if self.use_pixels:
+            self.features["pixels"] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
+            )
+        else:
+            self.features.pop("pixels", None)
+
+    @property
+    def tasks(self) -> list[str]:
+        names = [t.strip() for t in (self.task or "").split(",") if t.strip()]
+        if not names:
+            raise ValueError(f"env.task must name at least one Adroit task (door, hammer, pen), got {self.task!r}")
+        return [get_task(name).name for name in names]
+
+    @property
+    def gym_kwargs(self) -> dict[str, Any]:
+        return {
+            "n_points": self.n_points,
+            "image_size": self.image_size,
+            "episode_length": self.episode_length or None,
+            "use_pixels": self.use_pixels,
+            "fast_render": self.fast_render,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """{task name: {0: VectorEnv of n_envs copies}}; async envs start their workers by forkserver."""
+        if n_envs < 1:
+            raise ValueError(f"n_envs must be at least 1, got {n_envs}")
+        factory_kwargs = tuple(sorted(self.gym_kwargs.items()))
+        out: dict[str, dict[int, gym.vector.VectorEnv]] = {}
+        for task in self.tasks:
+            fns = [AdroitPointCloudEnvFactory(task, factory_kwargs) for _ in range(n_envs)]
+            if use_async_envs and n_envs > 1:
+                vec = gym.vector.AsyncVectorEnv(
+                    fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+                )
+            else:
+                vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+            out[task] = {0: vec}
+        return out
+
+    def get_env_processors(self):
+        """Identity: the observations already have the shapes and dtypes the policy expects."""
+        from lerobot.processor import PolicyProcessorPipeline
+
+        return PolicyProcessorPipeline(steps=[]), PolicyProcessorPipeline(steps=[])
