@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """One-off: the DAPG expert pickles of aravindr93/hand_dapg -> pickle-free ``.npz`` files for the package.
 
-``python tools/convert_dapg_experts.py --src /work/shared/adroit/dapg_policies --dst src/lerobot_pocketdp3/experts/adroit``
+``python tools/convert_dapg_experts.py --src ../shared/adroit/dapg_policies \
+--dst src/lerobot_pocketdp3/experts/adroit``
 
 Each pickle holds an ``mjrl.policies.gaussian_mlp.MLP`` whose ``model`` is an ``mjrl.utils.fc_network.FCNetwork``:
 ``a = out_scale * fc_L(tanh(... tanh(fc_1((o - in_shift) / (in_scale + 1e-8))))) + out_shift``, torch tensors

@@ -13,5 +13,5 @@ from . import fast_loading
 
 fast_loading.install()  # numeric dataset windows from numpy instead of python lists; POCKETDP3_FAST_LOADER=0 skips
 
-from .envs import metaworld as _metaworld_env  # noqa: E402,F401  registers the `metaworld_pointcloud` env
 from .envs import adroit as _adroit_env  # noqa: E402,F401  registers the `adroit_pointcloud` env
+from .envs import metaworld as _metaworld_env  # noqa: E402,F401  registers the `metaworld_pointcloud` env

@@ -1,25 +1,31 @@
-"""Scripted-expert demonstrations of a MetaWorld v3 task as a LeRobotDataset v3 with point clouds.
+"""Expert demonstrations of a MetaWorld v3 or Adroit task as a LeRobotDataset v3 with point clouds.
 
 ``lerobot-pocketdp3-collect --task assembly-v3 --episodes 10 --root DIR --repo-id local/mw-assembly``
+``lerobot-pocketdp3-collect --task adroit-door --episodes 10 --root DIR --repo-id local/adroit-door``
 
-DP3's protocol: MetaWorld's scripted expert (``metaworld.policies``) acts for ``--max-steps`` (200)
-steps from a seeded reset; the episode is kept only if the task was solved on at least
-``--min-success-steps`` (5) of them, otherwise the next seed is tried, up to ``--max-retries``
-failed episodes in all. Seeds run ``--seed-start``, ``--seed-start + 1``, ... in the *demo* scene stream
-(:mod:`lerobot_pocketdp3.envs.scenes`), which no evaluation env can reach, and the kept and the rejected seeds
-are written to ``meta/pocketdp3_collection.json`` inside the dataset.
+One collector serves both suites (:class:`Suite` picks the env, its expert and its defaults from the task name).
+DP3's protocol: the expert acts for ``--max-steps`` steps from a seeded reset and the episode is kept only if the
+task was solved on at least ``--min-success-steps`` steps, otherwise the next seed is tried, up to
+``--max-retries`` failed episodes in all. MetaWorld: the scripted expert (``metaworld.policies``), 200 steps,
+success on >= 5 of them. Adroit: the DAPG expert shipped with the package (:mod:`lerobot_pocketdp3.experts`), the
+task's episode length (door, hammer 100, pen 50 env steps), kept when the goal held on >= 10 simulator steps (DP3's
+``n_goal_achieved_total >= 10``; each env step is 2 simulator steps). Seeds run ``--seed-start``,
+``--seed-start + 1``, ... in the *demo* scene stream (:mod:`lerobot_pocketdp3.envs.scenes`), which no evaluation
+env can reach, and the kept and the rejected seeds are written to ``meta/pocketdp3_collection.json`` inside the
+dataset.
 
 Dataset features (all frames of an episode; the recorded action is the expert's, clipped to the
 action space as the env applies it):
 
 * ``observation.pointcloud``: float32 (512, 3), world-frame xyz;
-* ``observation.state``: float32 (9,), end-effector and finger-site positions;
+* ``observation.state``: float32, MetaWorld (9,) end-effector and finger-site positions, Adroit (24,) hand joints;
 * ``observation.image``: image (128, 128, 3), RGB from the depth camera (left out with ``--no-image``,
   which halves the rendering work);
-* ``action``: float32 (4,);
-* the task string is the task name (``assembly-v3``).
+* ``action``: float32, MetaWorld (4,), Adroit (28,) door, (26,) hammer, (24,) pen;
+* the task string is the task name (``assembly-v3``, ``adroit-door``).
 
-fps is 80, MetaWorld's control rate (5 x 2.5 ms of simulation per step); DP3 itself stores no rate.
+fps is the control rate: MetaWorld 80 (5 x 2.5 ms of simulation per step), Adroit 50 (2 x 5 x 2 ms); DP3 itself
+stores no rate.
 
 The dataset is written into a hidden sibling directory (``.<name>.partial-*``) and renamed to
 ``--root`` only once it is complete, so an interrupted run leaves nothing that looks finished. An
@@ -45,6 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_pocketdp3.envs import adroit_tasks
+from lerobot_pocketdp3.envs.adroit import AdroitPointCloudEnv
 from lerobot_pocketdp3.envs.metaworld import (
     ACTION_DIM,
     CONTROL_FPS,
@@ -62,6 +70,7 @@ __all__ = [
     "CollectResult",
     "CollectionError",
     "Episode",
+    "Suite",
     "collect",
     "dataset_features",
     "main",
@@ -80,6 +89,67 @@ class CollectionError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class Suite:
+    """Which benchmark a task belongs to, and the collection defaults that come with it.
+
+    Args:
+        name: ``metaworld`` or ``adroit``.
+        task: the task's canonical name as stored in the dataset (``assembly-v3``, ``adroit-door``).
+        max_steps: default episode length in env steps.
+        min_success_steps: default keep rule (steps on which the task was solved).
+        fps: control rate of the env.
+        robot_type: recorded in the dataset's metadata.
+    """
+
+    name: str
+    task: str
+    max_steps: int
+    min_success_steps: int
+    fps: int
+    robot_type: str
+
+    @classmethod
+    def of(cls, task: str) -> Suite:
+        """The suite of ``task``: an Adroit name (``door``, ``adroit-door``) or a MetaWorld v3 task."""
+        is_adroit = str(task).lower().removeprefix("adroit-") in adroit_tasks.TASKS or str(task).startswith("adroit")
+        if is_adroit or any(task == row.gym_id for row in adroit_tasks.TASKS.values()):
+            row = adroit_tasks.get_task(task)  # unknown adroit-<x>: lists the Adroit tasks
+            return cls("adroit", f"adroit-{row.name}", row.episode_length, row.min_goal_steps, 50, "adroit_hand")
+        try:
+            name = get_task(task).name
+        except ValueError as err:
+            raise ValueError(f"{err}; Adroit tasks: {', '.join(f'adroit-{t}' for t in adroit_tasks.TASKS)}") from None
+        return cls("metaworld", name, 200, 5, CONTROL_FPS, "sawyer")
+
+    def make_env(self, config: CollectConfig) -> MetaWorldPointCloudEnv | AdroitPointCloudEnv:
+        """The env of a collection run: demonstration scenes, whole episodes (no early termination)."""
+        if self.name == "adroit":
+            return AdroitPointCloudEnv(
+                self.task,
+                n_points=config.n_points,
+                image_size=config.image_size,
+                episode_length=config.max_steps,
+                use_pixels=config.include_image,
+                scene_stream=DEMO_STREAM,
+            )
+        return MetaWorldPointCloudEnv(
+            self.task,
+            n_points=config.n_points,
+            image_size=config.image_size,
+            episode_length=config.max_steps,
+            use_pixels=config.include_image,
+            terminate_on_success=False,
+            scene_stream=DEMO_STREAM,
+        )
+
+    def features(self, env: MetaWorldPointCloudEnv | AdroitPointCloudEnv, config: CollectConfig) -> dict[str, dict]:
+        """The LeRobotDataset feature spec of the run."""
+        if isinstance(env, AdroitPointCloudEnv):
+            return env.dataset_features(config.include_image)
+        return dataset_features(config.n_points, config.image_size, config.include_image)
+
+
+@dataclass(frozen=True)
 class CollectConfig:
     """Everything one collection run needs."""
 
@@ -90,10 +160,11 @@ class CollectConfig:
     seed_start: int = 0
     max_retries: int = 20
     """Failed expert episodes tolerated in all before giving up."""
-    max_steps: int = 200
-    """Episode length in env steps (DP3: 200)."""
-    min_success_steps: int = 5
-    """Keep an episode only if it succeeded on at least this many steps (DP3: 5)."""
+    max_steps: int | None = None
+    """Episode length in env steps; None takes the suite's (DP3: MetaWorld 200, Adroit the task's 100 or 50)."""
+    min_success_steps: int | None = None
+    """Keep an episode only if it succeeded on at least this many steps; None takes the suite's (DP3: MetaWorld
+    5 env steps, Adroit 10 simulator steps)."""
     n_points: int = 512
     image_size: int = 128
     include_image: bool = True
@@ -103,7 +174,11 @@ class CollectConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        get_task(self.task)  # unknown task: one clear error with close matches
+        suite = Suite.of(self.task)  # unknown task: one clear error with close matches
+        if self.max_steps is None:
+            object.__setattr__(self, "max_steps", suite.max_steps)
+        if self.min_success_steps is None:
+            object.__setattr__(self, "min_success_steps", suite.min_success_steps)
         if self.episodes < 1:
             raise ValueError(f"episodes must be at least 1, got {self.episodes}")
         if self.max_steps < 2:
@@ -170,8 +245,10 @@ def dataset_features(n_points: int = 512, image_size: int = 128, include_image: 
     return features
 
 
-def run_expert_episode(env: MetaWorldPointCloudEnv, expert: object, seed: int, max_steps: int) -> Episode:
-    """Roll the scripted expert out for ``max_steps`` steps from ``reset(seed=seed)``.
+def run_expert_episode(
+    env: MetaWorldPointCloudEnv | AdroitPointCloudEnv, expert: object, seed: int, max_steps: int
+) -> Episode:
+    """Roll the expert out for ``max_steps`` steps from ``reset(seed=seed)``.
 
     The env must not terminate on success (DP3 keeps the whole episode). Frame ``t`` holds the
     observation before step ``t`` and the action taken there.
@@ -190,18 +267,6 @@ def run_expert_episode(env: MetaWorldPointCloudEnv, expert: object, seed: int, m
         if terminated or truncated:
             break
     return Episode(seed=seed, frames=frames, success_steps=success_steps)
-
-
-def _make_env(config: CollectConfig) -> MetaWorldPointCloudEnv:
-    return MetaWorldPointCloudEnv(
-        config.task,
-        n_points=config.n_points,
-        image_size=config.image_size,
-        episode_length=config.max_steps,
-        use_pixels=config.include_image,
-        terminate_on_success=False,
-        scene_stream=DEMO_STREAM,
-    )
 
 
 def _check_target(root: Path, overwrite: bool) -> None:
@@ -224,8 +289,9 @@ def collect(config: CollectConfig) -> CollectResult:
     root.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
     staging = work / root.name
-    task = get_task(config.task).name
-    env = _make_env(config)
+    suite = Suite.of(config.task)
+    task = suite.task
+    env = suite.make_env(config)
     dataset = None
     kept: list[Episode] = []
     failed: list[int] = []
@@ -234,10 +300,10 @@ def collect(config: CollectConfig) -> CollectResult:
     try:
         dataset = LeRobotDataset.create(
             repo_id=config.repo_id,
-            fps=CONTROL_FPS,
-            features=dataset_features(config.n_points, config.image_size, config.include_image),
+            fps=suite.fps,
+            features=suite.features(env, config),
             root=staging,
-            robot_type="sawyer",
+            robot_type=suite.robot_type,
             use_videos=False,
             image_writer_threads=config.image_writer_threads,
         )
@@ -270,7 +336,7 @@ def collect(config: CollectConfig) -> CollectResult:
                     )
                     if len(failed) > config.max_retries:
                         raise CollectionError(
-                            f"the scripted expert for {task} failed {len(failed)} episodes "
+                            f"the expert for {task} failed {len(failed)} episodes "
                             f"(seeds {failed}; needs success on >= {config.min_success_steps} of "
                             f"{config.max_steps} steps) and kept only {len(kept)} of {config.episodes}; "
                             "raise --max-retries or --max-steps, or pick another task"
@@ -292,13 +358,14 @@ def collect(config: CollectConfig) -> CollectResult:
         )
         info = {
             "task": task,
+            "suite": suite.name,
             "repo_id": config.repo_id,
             "scene_stream": DEMO_STREAM,
             "episode_seeds": result.seeds,
             "rejected_seeds": failed,
             "success_steps": result.success_steps,
             "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
-            "fps": CONTROL_FPS,
+            "fps": suite.fps,
             "frames": result.frames,
             "seconds": round(seconds, 2),
         }
@@ -329,20 +396,25 @@ def _move_into_place(staging: Path, root: Path) -> None:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="lerobot-pocketdp3-collect",
-        description="Collect MetaWorld v3 scripted-expert demos with point clouds as a LeRobotDataset.",
+        description="Collect MetaWorld v3 or Adroit expert demos with point clouds as a LeRobotDataset.",
     )
-    p.add_argument("--task", required=True, help="MetaWorld v3 task, e.g. assembly-v3")
+    p.add_argument("--task", required=True, help="MetaWorld v3 task (e.g. assembly-v3) or Adroit task (adroit-door)")
     p.add_argument("--episodes", type=int, default=10, help="successful episodes to keep (default 10)")
     p.add_argument("--root", type=Path, required=True, help="dataset directory to create")
     p.add_argument("--repo-id", required=True, help="dataset repo id, e.g. local/mw-assembly")
     p.add_argument("--seed-start", type=int, default=0, help="first reset seed (default 0)")
     p.add_argument("--max-retries", type=int, default=20, help="failed expert episodes tolerated in all (default 20)")
-    p.add_argument("--max-steps", type=int, default=200, help="episode length in steps (default 200)")
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="episode length in steps (default: MetaWorld 200, Adroit the task's)",
+    )
     p.add_argument(
         "--min-success-steps",
         type=int,
-        default=5,
-        help="keep an episode only if it succeeded on at least this many steps (default 5)",
+        default=None,
+        help="keep an episode only if it succeeded on at least this many steps (default: MetaWorld 5, Adroit 10)",
     )
     p.add_argument("--n-points", type=int, default=512, help="points per cloud (default 512)")
     p.add_argument("--image-size", type=int, default=128, help="camera image side in pixels (default 128)")

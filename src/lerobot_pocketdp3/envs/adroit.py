@@ -84,7 +84,9 @@ def require_gymnasium_robotics() -> None:
     import importlib.util
 
     if importlib.util.find_spec("gymnasium_robotics") is None:
-        raise ImportError(f"the adroit_pointcloud env needs gymnasium-robotics, which is not installed; {ADROIT_EXTRA_HINT}")
+        raise ImportError(
+            f"the adroit_pointcloud env needs gymnasium-robotics, which is not installed; {ADROIT_EXTRA_HINT}"
+        )
 
 
 class _AdroitSimulation:
@@ -98,7 +100,9 @@ class _AdroitSimulation:
         try:
             import gymnasium_robotics
         except ImportError as err:
-            raise ImportError(f"the adroit_pointcloud env needs gymnasium-robotics ({err}); {ADROIT_EXTRA_HINT}") from err
+            raise ImportError(
+                f"the adroit_pointcloud env needs gymnasium-robotics ({err}); {ADROIT_EXTRA_HINT}"
+            ) from err
 
         self._mujoco = mujoco
         self.row = row
@@ -109,7 +113,9 @@ class _AdroitSimulation:
         self.env = gym.make(row.gym_id, disable_env_checker=True).unwrapped
         model = self.env.model
         if model.nu != row.action_dim:
-            raise RuntimeError(f"task {row.name}: {row.gym_id} has {model.nu} actuators, the table says {row.action_dim}")
+            raise RuntimeError(
+                f"task {row.name}: {row.gym_id} has {model.nu} actuators, the table says {row.action_dim}"
+            )
 
         # The render-only model: the same XML, with the task's camera added or moved.
         spec = mujoco.MjSpec.from_file(self.env.fullpath)
@@ -339,7 +345,11 @@ class AdroitPointCloudEnv(gym.Env):
                 "shape": (self.image_size, self.image_size, 3),
                 "names": ["height", "width", "channels"],
             },
-            ACTION: {"dtype": "float32", "shape": (self.action_dim,), "names": [f"a{i}" for i in range(self.action_dim)]},
+            ACTION: {
+                "dtype": "float32",
+                "shape": (self.action_dim,),
+                "names": [f"a{i}" for i in range(self.action_dim)],
+            },
         }
         if not include_image:
             del features[OBS_IMAGE]
