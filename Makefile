@@ -1,4 +1,5 @@
-# The two commands: `make demo` (collect -> train -> evaluate PocketDP3 on MetaWorld, CPU, no Hub)
+# The two commands: `make demo` (collect -> train -> evaluate PocketDP3 on MetaWorld, CPU, no Hub;
+# `make demo TASK=adroit-door` does the same on Adroit door, also adroit-hammer and adroit-pen)
 # and `make test`. Both create the Python 3.12 environment they need on first use.
 VENV ?= .venv
 BIN := $(VENV)/bin

@@ -2,7 +2,8 @@
 
 For each task: one 10-demo dataset with point clouds *and* images (so both kinds of policy train on the same
 episodes), then for each policy, seed and budget the stock `lerobot-train`, then the stock `lerobot-eval` on
-`metaworld_pointcloud` with the same seeds. Two kinds of budget:
+the task's point-cloud env (`metaworld_pointcloud`, or `adroit_pointcloud` for `adroit-*` tasks such as
+`adroit-door`) with the same seeds. Two kinds of budget:
 
 * `steps:N`   the same number of optimizer steps for every policy;
 * `minutes:M` the same wall-clock training minutes on this machine: a 50-step calibration run measures each
@@ -37,6 +38,7 @@ import time
 from pathlib import Path
 
 from benchmarks._common import base_parser, machine_info, md_table, write_results
+from lerobot_pocketdp3.envs import env_type_for
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
@@ -94,7 +96,7 @@ def train(policy: str, task: str, data: Path, steps: int, seed: int, batch: int,
            f"--output_dir={out}", "--wandb.enable=false"]
     if eval_freq:
         pixels = str(policy.startswith("diffusion")).lower()
-        cmd += ["--env.type=metaworld_pointcloud", f"--env.task={task}", f"--env.use_pixels={pixels}",
+        cmd += [f"--env.type={env_type_for(task)}", f"--env.task={task}", f"--env.use_pixels={pixels}",
                 f"--env_eval_freq={eval_freq}",
                 f"--eval.n_episodes={eval_episodes}", f"--eval.batch_size={eval_episodes}",
                 "--eval.use_async_envs=false"]
@@ -117,7 +119,7 @@ def evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, log: Pa
              device: str = "cpu") -> dict:
     """lerobot-eval; RGB is rendered only for policies that read images."""
     _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", f"--policy.device={device}",
-          "--env.type=metaworld_pointcloud", f"--env.task={task}", f"--env.use_pixels={str(pixels).lower()}",
+          f"--env.type={env_type_for(task)}", f"--env.task={task}", f"--env.use_pixels={str(pixels).lower()}",
           f"--eval.n_episodes={episodes}",
           f"--eval.batch_size={episodes}", "--eval.use_async_envs=false", f"--seed={seed}", f"--output_dir={out}"], log)
     return json.loads((out / "eval_info.json").read_text())["overall"]
@@ -254,7 +256,8 @@ def main() -> None:
                "success (lerobot-eval)"]
     headers += ["SR5"] if args.eval_freq else []
     body = md_table(headers, rows) + (
-        "\n\nSuccess: lerobot-eval on metaworld_pointcloud, seeds 1000.., the final (EMA for PocketDP3) weights. "
+        "\n\nSuccess: lerobot-eval on the task's point-cloud env (metaworld_pointcloud or adroit_pointcloud), "
+        "seeds 1000.., the final (EMA for PocketDP3) weights. "
         "s/step: data + update seconds per step (median of 10-step windows) in a short calibration run, which sets "
         "the step count of a "
         "`minutes:` budget (and of a capped `steps:` budget). Train minutes include lerobot-train's start-up and "

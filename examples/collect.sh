@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Step 1: collect scripted-expert demos of one MetaWorld v3 task as a LeRobotDataset with point clouds.
+# Step 1: collect expert demos of one MetaWorld v3 task (scripted expert) or Adroit task (adroit-door,
+# adroit-hammer, adroit-pen: the shipped DAPG expert) as a LeRobotDataset with point clouds.
 # PocketDP3 needs no camera image, so by default none is stored (COLLECT_ARGS="" keeps it, e.g. to
 # train LeRobot's diffusion policy on the same data).
 # Usage: TASK=assembly-v3 EPISODES=10 DATA=outputs/data/assembly-v3 examples/collect.sh

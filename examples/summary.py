@@ -11,6 +11,7 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
+from lerobot_pocketdp3.envs import env_type_for
 from lerobot_pocketdp3.metrics import parse_train_log, plot_success, read_eval_info, sr5
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters
 from lerobot_pocketdp3.viz import load_frame, render_frame
@@ -69,7 +70,8 @@ def main() -> None:
 
     print()
     print("=" * 72)
-    print(f"PocketDP3-tiny on MetaWorld {args.task}  (10 demos, CPU)")
+    suite = "Adroit" if env_type_for(args.task) == "adroit_pointcloud" else "MetaWorld"
+    print(f"PocketDP3-tiny on {suite} {args.task}  (10 demos, CPU)")
     print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes")
     if points:
         curve_txt = ", ".join(f"{pt.step}: {pt.success:.0f}%" for pt in points)
@@ -84,7 +86,7 @@ def main() -> None:
     print(f"  checkpoint: {ckpt}")
     print(f"  pictures: {cloud}" + (f", {curve}" if curve else ""))
     print("  evaluate again:")
-    print(f"    lerobot-eval --policy.path={ckpt} --env.type=metaworld_pointcloud --env.task={args.task} "
+    print(f"    lerobot-eval --policy.path={ckpt} --env.type={env_type_for(args.task)} --env.task={args.task} "
           "--eval.n_episodes=20 --eval.batch_size=20 --output_dir=outputs/eval_again")
     print("  push to the Hub (needs `hf auth login`):")
     print(f"    hf upload <user>/pocketdp3-{args.task} {ckpt}")

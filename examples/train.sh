@@ -6,6 +6,8 @@ set -euo pipefail
 TASK="${TASK:-button-press-topdown-v3}"
 DATA="${DATA:-outputs/data/$TASK}"
 REPO_ID="${REPO_ID:-local/mw-$TASK}"
+# adroit-* tasks (adroit-door, adroit-hammer, adroit-pen) run on adroit_pointcloud, the rest on MetaWorld.
+case "$TASK" in adroit-*) ENV_TYPE="${ENV_TYPE:-adroit_pointcloud}" ;; *) ENV_TYPE="${ENV_TYPE:-metaworld_pointcloud}" ;; esac
 RUN="${RUN:-outputs/runs/$TASK}"
 VARIANT="${VARIANT:-tiny}"
 STEPS="${STEPS:-1000}"
@@ -22,7 +24,7 @@ lerobot-train \
   --policy.type=pocketdp3 --policy.variant="$VARIANT" --policy.device=cpu --policy.use_amp="$AMP" \
   --policy.push_to_hub=false \
   --dataset.repo_id="$REPO_ID" --dataset.root="$DATA" \
-  --env.type=metaworld_pointcloud --env.task="$TASK" --env.use_pixels="${USE_PIXELS:-false}" \
+  --env.type="$ENV_TYPE" --env.task="$TASK" --env.use_pixels="${USE_PIXELS:-false}" \
   --env_eval_freq="$EVAL_FREQ" --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size="$EVAL_EPISODES" --eval.use_async_envs=false \
   --steps="$STEPS" --batch_size="$BATCH" --save_freq="$STEPS" --log_freq=50 \
   --num_workers="$WORKERS" --seed="$SEED" --output_dir="$RUN" --wandb.enable=false ${TRAIN_ARGS:-} \

@@ -111,8 +111,7 @@ class Suite:
     @classmethod
     def of(cls, task: str) -> Suite:
         """The suite of ``task``: an Adroit name (``door``, ``adroit-door``) or a MetaWorld v3 task."""
-        is_adroit = str(task).lower().removeprefix("adroit-") in adroit_tasks.TASKS or str(task).startswith("adroit")
-        if is_adroit or any(task == row.gym_id for row in adroit_tasks.TASKS.values()):
+        if adroit_tasks.is_adroit_task(task):
             row = adroit_tasks.get_task(task)  # unknown adroit-<x>: lists the Adroit tasks
             return cls("adroit", f"adroit-{row.name}", row.episode_length, row.min_goal_steps, 50, "adroit_hand")
         try:

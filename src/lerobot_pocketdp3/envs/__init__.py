@@ -13,6 +13,7 @@ from lerobot_pocketdp3.envs.adroit import (  # noqa: E402
     AdroitPointCloudEnvConfig,
     AdroitPointCloudEnvFactory,
 )
+from lerobot_pocketdp3.envs.adroit_tasks import is_adroit_task  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld import (  # noqa: E402
     MetaWorldPointCloudEnv,
     MetaWorldPointCloudEnvConfig,
@@ -31,5 +32,12 @@ __all__ = [
     "MetaWorldPointCloudEnvFactory",
     "MetaWorldTask",
     "RenderingUnavailableError",
+    "env_type_for",
     "get_task",
 ]
+
+
+def env_type_for(task: str) -> str:
+    """The LeRobot ``--env.type`` that runs ``task``: ``adroit_pointcloud`` for Adroit tasks (``adroit-door``),
+    ``metaworld_pointcloud`` otherwise."""
+    return "adroit_pointcloud" if is_adroit_task(task) else "metaworld_pointcloud"

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 from lerobot_pocketdp3.pointcloud import CropBox
 
-__all__ = ["TASKS", "AdroitCamera", "AdroitTask", "get_task"]
+__all__ = ["TASKS", "AdroitCamera", "AdroitTask", "get_task", "is_adroit_task"]
 
 _TURN_Z = (math.cos(3.14 / 2), 0.0, 0.0, math.sin(3.14 / 2))
 """(w, x, y, z): mj_envs' ``euler="0 0 3.14"`` (radians) of the ``top`` camera."""
@@ -122,6 +122,12 @@ TASKS: dict[str, AdroitTask] = {
     )
 }
 """Door, hammer and pen, by short name."""
+
+
+def is_adroit_task(name: str) -> bool:
+    """Whether ``name`` means an Adroit task (``door``, ``adroit-...``, ``AdroitHand...``), known or not."""
+    key = str(name).strip()
+    return key.lower().startswith("adroit") or key in TASKS
 
 
 def get_task(name: str) -> AdroitTask:
