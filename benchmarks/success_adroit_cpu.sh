@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Adroit success side by side on the 2-core CPU (benchmarks/results/success_cpu_adroit.md): door, hammer and pen,
+# PocketDP3-tiny and -base, 3 training minutes each at batch 64, 20 evaluation-stream episodes (seeds 1000-1019);
+# LeRobot's DiffusionPolicy (diffusion-small) on door, the cell the CPU budget allowed. Resumable: each call reuses
+# the runs already in outputs/bench_success; the last call only tables what is there.
+#   bash benchmarks/success_adroit_cpu.sh
+# The cells it leaves out (DiffusionPolicy on hammer and pen) come from
+#   python -m benchmarks.success --batch-size 64 --budget minutes:3 --max-minutes 3 --episodes 20 --seeds 0 \
+#     --tasks adroit-hammer,adroit-pen --policies diffusion-small --tag partial_adroit
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python}
+S=(-m benchmarks.success --batch-size 64 --budget minutes:3 --max-minutes 3 --episodes 20 --seeds 0)
+TASKS=adroit-door,adroit-hammer,adroit-pen
+"$PY" "${S[@]}" --tasks "$TASKS" --policies tiny,base --tag partial_adroit
+"$PY" "${S[@]}" --tasks adroit-door --policies diffusion-small --tag partial_adroit
+"$PY" "${S[@]}" --tasks "$TASKS" --policies tiny,base,diffusion-small --report-only --tag cpu_adroit
