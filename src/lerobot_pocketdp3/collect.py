@@ -99,6 +99,8 @@ class Suite:
         min_success_steps: default keep rule (steps on which the task was solved).
         fps: control rate of the env.
         robot_type: recorded in the dataset's metadata.
+        success_steps_per_step: how many success tests one env step makes (Adroit: its action repeat, 2, since
+            the keep rule counts simulator steps; MetaWorld: 1).
     """
 
     name: str
@@ -107,13 +109,22 @@ class Suite:
     min_success_steps: int
     fps: int
     robot_type: str
+    success_steps_per_step: int = 1
 
     @classmethod
     def of(cls, task: str) -> Suite:
         """The suite of ``task``: an Adroit name (``door``, ``adroit-door``) or a MetaWorld v3 task."""
         if adroit_tasks.is_adroit_task(task):
             row = adroit_tasks.get_task(task)  # unknown adroit-<x>: lists the Adroit tasks
-            return cls("adroit", f"adroit-{row.name}", row.episode_length, row.min_goal_steps, 50, "adroit_hand")
+            return cls(
+                "adroit",
+                f"adroit-{row.name}",
+                row.episode_length,
+                row.min_goal_steps,
+                50,
+                "adroit_hand",
+                row.action_repeat,
+            )
         try:
             name = get_task(task).name
         except ValueError as err:
@@ -185,9 +196,10 @@ class CollectConfig:
             raise ValueError(f"max_steps must be at least 2, got {self.max_steps}")
         if self.max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
-        if not 0 <= self.min_success_steps <= self.max_steps:
+        most = self.max_steps * suite.success_steps_per_step
+        if not 0 <= self.min_success_steps <= most:
             raise ValueError(
-                f"min_success_steps must be in [0, max_steps={self.max_steps}], got {self.min_success_steps}"
+                f"min_success_steps must be in [0, {most}] for {self.max_steps} steps, got {self.min_success_steps}"
             )
         if self.seed_start < 0:
             raise ValueError(f"seed_start must be >= 0, got {self.seed_start}")
