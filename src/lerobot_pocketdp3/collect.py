@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_pocketdp3.envs import adroit_tasks
+from lerobot_pocketdp3.envs.adroit import CONTROL_FPS as ADROIT_FPS
 from lerobot_pocketdp3.envs.adroit import AdroitPointCloudEnv
 from lerobot_pocketdp3.envs.metaworld import (
     ACTION_DIM,
@@ -121,8 +122,8 @@ class Suite:
                 f"adroit-{row.name}",
                 row.episode_length,
                 row.min_goal_steps,
-                50,
-                "adroit_hand",
+                ADROIT_FPS,
+                AdroitPointCloudEnv.robot_type,
                 row.action_repeat,
             )
         try:
