@@ -41,7 +41,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
 
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task  # noqa: E402
-from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, scene_seed  # noqa: E402
+from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, scene_seed, simulator_seed  # noqa: E402
 from lerobot_pocketdp3.pointcloud import (  # noqa: E402
     DEFAULT_MIN_POINTS,
     CameraIntrinsics,
@@ -263,9 +263,9 @@ class MetaWorldPointCloudEnv(gym.Env):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         sim = self._ensure_sim()
-        if seed is not None:
-            # MetaWorld's reset ignores its seed argument; the stream keeps demo and eval scenes apart.
-            sim.env.seed(scene_seed(seed, self.scene_stream))
+        # MetaWorld's reset ignores its seed argument; the stream keeps demo and eval scenes apart, and an
+        # unseeded reset draws its scene from the stream too (never the simulator's own next draw).
+        sim.env.seed(simulator_seed(seed, self.scene_stream, self.np_random))
         self._raw_obs, _ = sim.env.reset()
         sim._mujoco.mj_forward(sim.env.model, sim.env.data)  # some tasks move bodies in reset
         self._steps = 0
