@@ -68,6 +68,11 @@ class PocketDP3Config(PreTrainedConfig):
         optimizer_weight_decay: AdamW weight decay (1e-8 on Adroit and MetaWorld, 1e-6 on RoboTwin).
         scheduler_name: diffusers learning-rate schedule name.
         scheduler_warmup_steps: Learning-rate warm-up steps.
+        optimizer_grad_clip_norm: Gradient-norm clipping threshold that lerobot-train applies (0 disables it).
+            LeRobot's AdamW preset clips at 10; the official DP3 and PocketDP3 code never clips.
+        check_finite_every_step: Check every training batch for NaN and inf. Off (the default), only the first
+            two training batches of a run and every inference call are checked: the check reads a value back
+            from the device, which on a GPU stalls the training step until the device catches up.
     """
 
     variant: Literal["tiny", "base"] = "tiny"
@@ -124,6 +129,10 @@ class PocketDP3Config(PreTrainedConfig):
     optimizer_weight_decay: float = 1e-8
     scheduler_name: str = "cosine"
     scheduler_warmup_steps: int = 500
+    optimizer_grad_clip_norm: float = 10.0
+
+    # Input checks.
+    check_finite_every_step: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -173,6 +182,9 @@ class PocketDP3Config(PreTrainedConfig):
         if not 0.0 <= self.ema_max_decay < 1.0 or self.ema_power <= 0:
             raise ValueError(f"EMA needs 0 <= ema_max_decay < 1 and ema_power > 0, got "
                              f"{self.ema_max_decay=}, {self.ema_power=}")
+        if not self.optimizer_grad_clip_norm >= 0:  # also refuses NaN
+            raise ValueError(f"`optimizer_grad_clip_norm` must be >= 0 (0 disables clipping), got "
+                             f"{self.optimizer_grad_clip_norm=}")
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = max(self.horizon - self.n_action_steps - self.n_obs_steps + 1, 0)
 
@@ -182,6 +194,7 @@ class PocketDP3Config(PreTrainedConfig):
             betas=self.optimizer_betas,
             eps=self.optimizer_eps,
             weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
     def get_scheduler_preset(self) -> DiffuserSchedulerConfig:

@@ -175,6 +175,13 @@ class DiffusionMixer(nn.Module):
 # --------------------------------------------------------------------------------------------------
 
 
+def distributed_rank_and_world() -> tuple[int, int]:
+    """(rank, world size) of this process in torch.distributed (torchrun, accelerate), or (0, 1) outside it."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
 def make_noise_scheduler(config: PocketDP3Config) -> DDIMScheduler:
     return DDIMScheduler(
         num_train_timesteps=config.num_train_timesteps,
@@ -208,9 +215,15 @@ class PocketDP3Model(nn.Module):
         actions = batch[ACTION]
         b = actions.shape[0]
         cond = self.encode(batch)
-        noise = torch.randn(actions.shape, device=actions.device, dtype=actions.dtype, generator=generator)
-        timesteps = torch.randint(0, scheduler.config.num_train_timesteps, (b,), device=actions.device,
-                                  generator=generator)
+        # LeRobot seeds every rank alike, so each rank draws the noise and timesteps of all `world` ranks and
+        # keeps its own slice: ranks never share a draw, and the union is what one process would draw for
+        # the effective batch. One process (world 1) draws exactly as before.
+        rank, world = distributed_rank_and_world()
+        mine = slice(rank * b, (rank + 1) * b)
+        noise = torch.randn((world * b, *actions.shape[1:]), device=actions.device, dtype=actions.dtype,
+                            generator=generator)[mine]
+        timesteps = torch.randint(0, scheduler.config.num_train_timesteps, (world * b,), device=actions.device,
+                                  generator=generator)[mine]
         noisy = scheduler.add_noise(actions, noise, timesteps)
         pred = self.mixer(noisy, timesteps, cond)
         target = actions if self.config.prediction_type == "sample" else noise
@@ -245,26 +258,47 @@ class PocketDP3Model(nn.Module):
 # --------------------------------------------------------------------------------------------------
 
 
+FINITE_CHECK_TRAINING_BATCHES = 2
+"""Training batches checked for NaN/inf at the start of a run (every one with `check_finite_every_step`)."""
+
+
 def _check_finite(name: str, value: Tensor) -> None:
+    """Raises on NaN or inf. On a GPU this reads one value back to the host: a sync, so not on every step."""
     if not torch.isfinite(value).all():
         bad = (~torch.isfinite(value)).sum().item()
-        raise ValueError(f"`{name}` contains {bad} NaN or inf value(s) (shape {tuple(value.shape)})")
+        raise ValueError(f"`{name}` contains {bad} NaN or inf value(s) (shape {tuple(value.shape)}); "
+                         "clean or drop those frames (the dataset's recording or the sensor produced them)")
 
 
-def check_observation(batch: dict[str, Tensor], config: PocketDP3Config, step_dims: int) -> None:
-    """Checks the policy inputs. `step_dims` is 1 for (B, ...) single-step inputs, 2 for (B, T, ...)."""
+def check_observation(batch: dict[str, Tensor], config: PocketDP3Config, step_dims: int,
+                      check_finite: bool = True) -> None:
+    """Checks the policy inputs. `step_dims` is 1 for (B, ...) single-step inputs, 2 for (B, T, ...).
+
+    Shapes are checked on the host (no sync); `check_finite` adds the NaN/inf check, which syncs on a GPU.
+    """
     if OBS_POINTCLOUD not in batch:
-        raise ValueError(f"PocketDP3 needs `{OBS_POINTCLOUD}` in the batch, got keys {sorted(batch)}")
+        raise ValueError(
+            f"PocketDP3 needs `{OBS_POINTCLOUD}` in the batch, got keys {sorted(batch)}; record point clouds "
+            "with lerobot-pocketdp3-collect or convert depth with lerobot_pocketdp3.pointcloud"
+        )
     pc = batch[OBS_POINTCLOUD]
     channels = config.pointcloud_feature.shape[-1]
     if pc.ndim != step_dims + 2 or pc.shape[-1] != channels or pc.shape[-2] < 1:
         lead = "(B, N, C)" if step_dims == 1 else "(B, T, N, C)"
         raise ValueError(f"`{OBS_POINTCLOUD}` must have shape {lead} with C={channels} and N >= 1, got "
                          f"{tuple(pc.shape)}")
+    n_points = config.pointcloud_feature.shape[0]
+    if pc.shape[-2] != n_points:
+        raise ValueError(
+            f"`{OBS_POINTCLOUD}` has {pc.shape[-2]} points per cloud but this policy was configured for "
+            f"{n_points} (the dataset's feature shape); every cloud must have {n_points} points: resample with "
+            "lerobot_pocketdp3.pointcloud.sample_fixed_size (or the env's n_points)"
+        )
     if step_dims == 2 and pc.shape[1] != config.n_obs_steps:
         raise ValueError(f"`{OBS_POINTCLOUD}` must have {config.n_obs_steps} observation steps (dim 1), got "
                          f"{tuple(pc.shape)}")
-    _check_finite(OBS_POINTCLOUD, pc)
+    if check_finite:
+        _check_finite(OBS_POINTCLOUD, pc)
     state_ft = config.robot_state_feature
     if state_ft is not None:
         if OBS_STATE not in batch:
@@ -274,10 +308,12 @@ def check_observation(batch: dict[str, Tensor], config: PocketDP3Config, step_di
         if state.ndim != step_dims + 1 or state.shape[-1] != state_ft.shape[0]:
             raise ValueError(f"`{OBS_STATE}` must end in dimension {state_ft.shape[0]}, got shape "
                              f"{tuple(state.shape)}")
-        _check_finite(OBS_STATE, state)
+        if check_finite:
+            _check_finite(OBS_STATE, state)
 
 
-def check_action(batch: dict[str, Tensor], config: PocketDP3Config) -> None:
+def check_action(batch: dict[str, Tensor], config: PocketDP3Config, check_finite: bool = True) -> None:
+    """Checks the training target `action` (B, horizon, A); `check_finite` as in :func:`check_observation`."""
     if ACTION not in batch:
         raise ValueError(f"Training PocketDP3 needs `{ACTION}` in the batch, got keys {sorted(batch)}")
     action = batch[ACTION]
@@ -285,7 +321,8 @@ def check_action(batch: dict[str, Tensor], config: PocketDP3Config) -> None:
     if action.ndim != 3 or action.shape[1:] != (config.horizon, a):
         raise ValueError(f"`{ACTION}` must have shape (B, horizon={config.horizon}, A={a}), got "
                          f"{tuple(action.shape)}")
-    _check_finite(ACTION, action)
+    if check_finite:
+        _check_finite(ACTION, action)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -300,6 +337,13 @@ class PocketDP3Policy(PreTrainedPolicy):
     name = "pocketdp3"
 
     def __init__(self, config: PocketDP3Config, **kwargs):
+        if not isinstance(config, PocketDP3Config):
+            kind = getattr(config, "type", None) or type(config).__name__
+            raise TypeError(
+                f"PocketDP3Policy needs a PocketDP3Config, got {type(config).__name__} (policy type {kind!r}): "
+                f"this checkpoint or config belongs to another policy; load it with its own class "
+                f"(lerobot.policies.factory.get_policy_class({kind!r})) or pass it as --policy.path to lerobot-eval"
+            )
         super().__init__(config)
         config.validate_features()
         self.config = config
@@ -311,6 +355,7 @@ class PocketDP3Policy(PreTrainedPolicy):
         else:
             self.ema = None
         self.noise_scheduler = make_noise_scheduler(config)
+        self._checked_training_batches = 0
         self._queues: dict[str, deque] = {}
         self.reset()
 
@@ -355,8 +400,12 @@ class PocketDP3Policy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None
                 ) -> tuple[Tensor, dict]:
         """Diffusion loss on a batch of pointcloud (B, T, N, C), state (B, T, S), action (B, H, A)."""
-        check_observation(batch, self.config, step_dims=2)
-        check_action(batch, self.config)
+        # NaN/inf checks sync a GPU with the host: only the first batches, unless `check_finite_every_step`.
+        check_finite = (self.config.check_finite_every_step
+                        or self._checked_training_batches < FINITE_CHECK_TRAINING_BATCHES)
+        check_observation(batch, self.config, step_dims=2, check_finite=check_finite)
+        check_action(batch, self.config, check_finite=check_finite)
+        self._checked_training_batches += int(check_finite)
         loss = self.model.compute_loss(batch, self.noise_scheduler, generator=generator)
         return loss, {}
 
@@ -405,7 +454,14 @@ class PocketDP3Policy(PreTrainedPolicy):
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         """Loads weights, refusing any checkpoint whose tensors do not match the config's network."""
         device = "cpu" if str(map_location) == "mps" else str(map_location)
-        saved = safetensors.torch.load_file(model_file, device=device)
+        try:
+            saved = safetensors.torch.load_file(model_file, device=device)
+        except (safetensors.SafetensorError, OSError, ValueError) as err:
+            raise ValueError(
+                f"Checkpoint {model_file} cannot be read ({type(err).__name__}: {err}): the file is truncated or "
+                "corrupted (an interrupted copy, download or save?); copy or download it again, or use another "
+                "checkpoint (lerobot-train keeps one per --save_freq steps)"
+            ) from err
         expected = model.state_dict()
         missing = sorted(set(expected) - set(saved))
         unexpected = sorted(set(saved) - set(expected))
@@ -422,6 +478,13 @@ class PocketDP3Policy(PreTrainedPolicy):
                 parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})")
             if mismatched:
                 parts.append(f"{len(mismatched)} with other shapes (e.g. {mismatched[:3]})")
+            out_key = "model.mixer.output_proj.bias"
+            if out_key in saved and out_key in expected and saved[out_key].shape != expected[out_key].shape:
+                parts.append(
+                    f"the checkpoint acts in {saved[out_key].shape[0]} dimensions but the config (from the env or "
+                    f"dataset) in {expected[out_key].shape[0]}: the action dimension of the data it was trained on "
+                    "differs from this env's; evaluate on the env the data came from"
+                )
             raise ValueError(f"Checkpoint {model_file} does not fit this PocketDP3 config: "
                              + "; ".join(parts))
         model.load_state_dict(saved, strict=True)
