@@ -35,8 +35,10 @@ import json
 import logging
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from collections.abc import Sequence
@@ -316,14 +318,44 @@ def collect(config: CollectConfig) -> CollectResult:
 
 
 def _move_into_place(staging: Path, root: Path) -> None:
-    """Rename the finished dataset to ``root``, replacing an old one only now (``--overwrite``)."""
+    """Rename the finished dataset to ``root``, replacing an old one only now (``--overwrite``).
+
+    SIGINT and SIGTERM wait until both renames are done: between them neither the old nor the new dataset is
+    at ``root``, and the cleanup of an interrupted run would delete the new one.
+    """
     old = None
-    if root.exists():
-        old = root.with_name(f".{root.name}.old-{os.getpid()}")
-        root.rename(old)
-    staging.rename(root)
+    blocked = _block_interrupts()
+    try:
+        if root.exists():
+            old = root.with_name(f".{root.name}.old-{os.getpid()}")
+            root.rename(old)
+        staging.rename(root)
+    finally:
+        _unblock_interrupts(blocked)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+_INTERRUPTS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _block_interrupts() -> bool:
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    signal.pthread_sigmask(signal.SIG_BLOCK, _INTERRUPTS)
+    return True
+
+
+def _unblock_interrupts(blocked: bool) -> None:
+    if blocked:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _INTERRUPTS)
+
+
+def _interrupted(signum: int, frame: object) -> None:
+    """SIGINT/SIGTERM handler of the CLI: unwind through collect()'s cleanup, which no second signal cuts short."""
+    for sig in _INTERRUPTS:
+        signal.signal(sig, signal.SIG_IGN)
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -361,6 +393,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import datasets
 
     datasets.disable_progress_bars()  # one "Map" bar per saved episode would bury ours
+    for sig in _INTERRUPTS:  # SIGTERM too (kill, a job scheduler): without a handler it skips the cleanup
+        signal.signal(sig, _interrupted)
     try:
         config = CollectConfig(
             task=args.task,
@@ -381,9 +415,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileExistsError, CollectionError) as err:
         print(f"lerobot-pocketdp3-collect: error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("lerobot-pocketdp3-collect: interrupted; nothing was written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as err:
+        name = str(err) or "SIGINT"
+        print(f"lerobot-pocketdp3-collect: interrupted by {name}; no partial dataset was left at {args.root}",
+              file=sys.stderr)
+        return 128 + int(getattr(signal, name, signal.SIGINT))
     print(
         f"{result.task}: {result.episodes} episodes, {result.frames} frames in {result.seconds:.1f} s "
         f"({result.frames_per_second:.1f} frames/s; {len(result.failed_seeds)} rejected: "
