@@ -214,7 +214,10 @@ class PocketDP3Config(PreTrainedConfig):
         if pc is None:
             raise ValueError(
                 f"PocketDP3 needs a point-cloud input feature `{OBS_POINTCLOUD}` of shape (N, 3), got input "
-                f"features {sorted(self.input_features or {})}"
+                f"features {sorted(self.input_features or {})}; record a dataset with point clouds "
+                "(lerobot-pocketdp3-collect for MetaWorld) or add them to yours from depth images with "
+                "lerobot_pocketdp3.pointcloud (depth_to_world_points, crop_to_box, sample_fixed_size), stored as "
+                f"a float32 (N, 3) feature `{OBS_POINTCLOUD}`"
             )
         if len(pc.shape) != 2 or pc.shape[-1] < 3:
             raise ValueError(f"`{OBS_POINTCLOUD}` must have shape (N, C) with C >= 3 (xyz first), got "

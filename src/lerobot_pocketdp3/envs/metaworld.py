@@ -278,7 +278,11 @@ class MetaWorldPointCloudEnv(gym.Env):
             raise RuntimeError(f"{self.task}: call reset() before step() (and after an episode ends)")
         act = np.asarray(action, dtype=np.float64).reshape(-1)
         if act.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {np.shape(action)}")
+            raise ValueError(
+                f"{self.task}: action must have shape ({ACTION_DIM},), got {np.shape(action)}: a policy trained on a "
+                f"dataset whose action dimension is not {ACTION_DIM} cannot act in this env; train on demos "
+                "collected from it (lerobot-pocketdp3-collect)"
+            )
         if not np.all(np.isfinite(act)):
             raise ValueError(f"action must be finite, got {act.tolist()}")
         raw_obs, reward, _, _, mw_info = self._sim.env.step(np.clip(act, -1.0, 1.0))

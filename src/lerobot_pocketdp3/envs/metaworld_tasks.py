@@ -144,5 +144,6 @@ def get_task(name: str) -> MetaWorldTask:
     close = difflib.get_close_matches(name, list(TASKS), n=5, cutoff=0.5)
     if not close and not name.endswith("-v3"):
         close = difflib.get_close_matches(f"{name}-v3", list(TASKS), n=5, cutoff=0.5)
-    hint = f"did you mean {', '.join(close)}?" if close else f"known tasks: {', '.join(sorted(TASKS))}"
+    known = f"known tasks: {', '.join(sorted(TASKS))}"
+    hint = f"did you mean {', '.join(close)}? ({known})" if close else known
     raise ValueError(f"unknown MetaWorld task {name!r} ({len(TASKS)} v3 tasks known); {hint}")
