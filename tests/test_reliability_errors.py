@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import make_batch, make_config
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from conftest import make_batch, make_config
 from lerobot_pocketdp3.envs import MetaWorldPointCloudEnv, MetaWorldPointCloudEnvConfig
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 from synthetic import synthetic_features, write_synthetic_dataset
@@ -75,8 +75,8 @@ def test_checkpoint_of_another_policy_type(tmp_path):
 
 
 def test_unknown_env_task_lists_the_known_ones():
-    with pytest.raises(ValueError, match=r"unknown MetaWorld task 'stack-the-cubes' \(50 v3 tasks known\); .*known tasks: "
-                                         r"assembly-v3, basketball-v3, .*window-open-v3"):
+    with pytest.raises(ValueError, match=r"unknown MetaWorld task 'stack-the-cubes' \(50 v3 tasks known\); "
+                                         r".*known tasks: assembly-v3, basketball-v3, .*window-open-v3"):
         MetaWorldPointCloudEnvConfig(task="stack-the-cubes")
     with pytest.raises(ValueError, match=r"did you mean assembly-v3"):
         MetaWorldPointCloudEnvConfig(task="assembly-v2")
