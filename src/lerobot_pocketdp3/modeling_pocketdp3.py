@@ -356,6 +356,10 @@ class PocketDP3Policy(PreTrainedPolicy):
             self.ema = None
         self.noise_scheduler = make_noise_scheduler(config)
         self._checked_training_batches = 0
+        # A host copy of `ema_step`, so that update() does not read the device buffer (a sync) every step;
+        # cleared when a state dict is loaded.
+        self._ema_step_host: int | None = None
+        self.register_load_state_dict_post_hook(lambda module, keys: setattr(module, "_ema_step_host", None))
         self._queues: dict[str, deque] = {}
         self.reset()
 
@@ -385,11 +389,14 @@ class PocketDP3Policy(PreTrainedPolicy):
         """Advances the EMA of the weights; lerobot-train calls this after each optimizer step."""
         if self.ema is None:
             return
-        decay = self.ema_decay(int(self.ema_step))
+        if self._ema_step_host is None:  # once per policy object (and after a load): reading a buffer syncs
+            self._ema_step_host = int(self.ema_step)
+        decay = self.ema_decay(self._ema_step_host)
         ema_params = list(self.ema.parameters())
         params = [p.detach().to(e.dtype) for p, e in zip(self.model.parameters(), ema_params, strict=True)]
         torch._foreach_lerp_(ema_params, params, 1.0 - decay)
         self.ema_step += 1
+        self._ema_step_host += 1
 
     @property
     def inference_model(self) -> PocketDP3Model:
