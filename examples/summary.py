@@ -3,6 +3,7 @@
 import argparse
 import json
 import logging
+import os
 import statistics
 import time
 from pathlib import Path
@@ -11,7 +12,16 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
-from lerobot_pocketdp3.metrics import parse_train_log, plot_success, read_eval_info, sr5
+from lerobot_pocketdp3.metrics import (
+    EvalScenes,
+    describe_scenes,
+    parse_train_log,
+    plot_success,
+    read_eval_info,
+    sr5,
+    training_eval_scenes,
+    uses_scene_streams,
+)
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters
 from lerobot_pocketdp3.viz import load_frame, render_frame
 
@@ -37,6 +47,8 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--task", required=True)
     p.add_argument("--seconds", default="", help="stage=seconds,... measured by the caller")
+    p.add_argument("--eval-seed", type=int, default=int(os.environ.get("SEED", 1000)),
+                   help="the --seed of the final lerobot-eval (examples/evaluate.sh: $SEED, default 1000)")
     args = p.parse_args()
     out = args.out
     ckpt = out / "train" / "checkpoints" / "last" / "pretrained_model"
@@ -44,7 +56,15 @@ def main() -> None:
     seconds = dict(kv.split("=") for kv in args.seconds.split(",") if kv)
 
     final = read_eval_info(out / "eval" / "eval_info.json")
-    points = parse_train_log(Path(f"{out / 'train'}.log"))
+    log = Path(f"{out / 'train'}.log")
+    points = parse_train_log(log)
+    train_scenes = training_eval_scenes(log, points[0].n_episodes) if points else None
+    final_scenes = EvalScenes(train_scenes.env_type if train_scenes else "metaworld_pointcloud", args.eval_seed,
+                              final.n_episodes)
+    collection = json.loads((data / "meta" / "pocketdp3_collection.json").read_text())
+    demo_seeds = collection["episode_seeds"]
+    demo_scenes = (f"{len(demo_seeds)} {collection.get('scene_stream', 'unknown')}-stream scenes, seeds "
+                   f"{min(demo_seeds)}-{max(demo_seeds)}")
     policy = PocketDP3Policy.from_pretrained(ckpt)
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     dataset = LeRobotDataset(f"local/mw-{args.task}", root=data)
@@ -57,7 +77,10 @@ def main() -> None:
         "task": args.task,
         "success_rate": final.success,
         "eval_episodes": final.n_episodes,
+        "eval_scenes": describe_scenes(final_scenes),
         "sr5_during_training": sr5(points) if points else None,
+        "training_eval_scenes": describe_scenes(train_scenes) if train_scenes else None,
+        "demo_scenes": demo_scenes,
         "training_curve": [(pt.step, pt.success, pt.train_minutes) for pt in points],
         "parameters": count_parameters(policy),
         "ms_per_action_chunk": latency,
@@ -69,12 +92,15 @@ def main() -> None:
 
     print()
     print("=" * 72)
-    print(f"PocketDP3-tiny on MetaWorld {args.task}  (10 demos, CPU)")
-    print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes")
+    print(f"PocketDP3-tiny on MetaWorld {args.task}  ({len(demo_seeds)} demos, CPU)")
+    kept_apart = uses_scene_streams(final_scenes.env_type)
+    print(f"  demos: {demo_scenes}" + ("; no evaluation below can start from one of them" if kept_apart else ""))
+    print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes "
+          f"({describe_scenes(final_scenes)})")
     if points:
         curve_txt = ", ".join(f"{pt.step}: {pt.success:.0f}%" for pt in points)
         best = min(5, len(points))
-        print(f"  during training ({points[0].n_episodes} episodes each): {curve_txt}; "
+        print(f"  during training ({describe_scenes(train_scenes)}, each time): {curve_txt}; "
               f"mean of the {best} best (SR5 with {len(points)} evaluations): {sr5(points):.0f}%")
     print(f"  parameters: {count_parameters(policy):,} ({count_parameters(policy) / 1e6:.2f}M)")
     print(f"  latency: {latency:.1f} ms per action chunk of {policy.config.n_action_steps} actions "

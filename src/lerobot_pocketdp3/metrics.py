@@ -6,6 +6,10 @@ lerobot-train (0.6.1) evaluates every `--env_eval_freq` steps on `--env.type` an
 e.g. ``lerobot-train ... 2>&1 | tee train.log``) and lerobot-eval's ``eval_info.json``.
 
 SR5 (DP3 / PocketDP3 protocol): the mean of the 5 highest evaluation success rates of a run.
+
+Every number says which scenes it was measured on (:func:`describe_scenes`): lerobot-train evaluates episodes
+``--seed`` .. ``--seed + n_episodes - 1`` (read from the config it logs at the start), and this package's envs
+turn those into *evaluation-stream* scenes, never a demo's (:mod:`lerobot_pocketdp3.envs.scenes`).
 """
 
 from __future__ import annotations
@@ -26,6 +30,10 @@ _TIME = r"(\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2})"
 _EVAL_AT = re.compile(_TIME + r".*Eval policy at step (\d+)")
 _OVERALL = re.compile(_TIME + r".*Suite overall aggregated: (\{.*\})\s*$")
 _START = re.compile(_TIME + r".*Start offline training")
+# lerobot-train pretty-prints its config at the start: top-level keys one space in, the env's nine.
+_CFG_SEED = re.compile(r"^ 'seed': (\d+|None),?\s*$")
+_CFG_ENV = re.compile(r"^ 'env': \{")
+_CFG_ENV_TYPE = re.compile(r"^ {9}'type': '([\w.-]+)',?\s*$")
 
 
 @dataclass
@@ -77,6 +85,63 @@ def parse_train_log(path: str | Path) -> list[EvalPoint]:
     return points
 
 
+@dataclass
+class EvalScenes:
+    """Which scenes an evaluation ran on: env type, first seed (None: unseeded) and episode count."""
+
+    env_type: str | None
+    start_seed: int | None
+    n_episodes: int
+
+    @property
+    def seeds(self) -> tuple[int, int] | None:
+        """First and last seed, or None for unseeded episodes."""
+        if self.start_seed is None or self.n_episodes < 1:
+            return None
+        return self.start_seed, self.start_seed + self.n_episodes - 1
+
+
+def uses_scene_streams(env_type: str | None) -> bool:
+    """Whether `env_type` is one of this package's envs, whose evaluation scenes are never demo scenes."""
+    if env_type is None:
+        return False
+    try:
+        from lerobot.envs.configs import EnvConfig
+
+        import lerobot_pocketdp3.envs  # noqa: F401  (registers the env types)
+
+        return EnvConfig.get_choice_class(env_type).__module__.startswith("lerobot_pocketdp3.")
+    except Exception:  # an env type unknown here
+        return False
+
+
+def describe_scenes(scenes: EvalScenes) -> str:
+    """E.g. "20 evaluation-stream episodes, seeds 0-19" (what every published number should say)."""
+    seeds = scenes.seeds
+    where = f"seeds {seeds[0]}-{seeds[1]}" if seeds else "unseeded"
+    if uses_scene_streams(scenes.env_type):
+        return f"{scenes.n_episodes} evaluation-stream episodes, {where}"
+    env = scenes.env_type or "an unknown env"
+    return f"{scenes.n_episodes} episodes of {env}, {where} (no scene streams: they may replay demo scenes)"
+
+
+def training_eval_scenes(path: str | Path, n_episodes: int) -> EvalScenes:
+    """The scenes of lerobot-train's evaluations, from the config it logs (``start_seed = --seed``)."""
+    seed: int | None = None
+    env_type: str | None = None
+    in_env = False
+    for line in Path(path).read_text(errors="replace").splitlines():
+        if m := _CFG_SEED.match(line):
+            seed = None if m.group(1) == "None" else int(m.group(1))
+        elif _CFG_ENV.match(line):
+            in_env = True
+        elif in_env and (m := _CFG_ENV_TYPE.match(line)):
+            env_type, in_env = m.group(1), False
+        elif _START.search(line):
+            break
+    return EvalScenes(env_type, seed, n_episodes)
+
+
 def read_eval_info(path: str | Path) -> EvalPoint:
     """Overall success of a lerobot-eval run (its eval_info.json); step is unknown (-1)."""
     overall = json.loads(Path(path).read_text())["overall"]
@@ -125,14 +190,24 @@ def plot_success(points: list[EvalPoint], out: str | Path, title: str = "") -> P
     return out
 
 
-def report(log: Path, final_eval: Path | None = None) -> dict:
+def report(log: Path, final_eval: Path | None = None, final_seed: int | None = None,
+           final_env: str | None = None) -> dict:
+    """SR5, the curve and the final success, each with the scenes it was measured on."""
     points = parse_train_log(log)
-    result = {"evaluations": [asdict(p) for p in points]}
+    result: dict = {"evaluations": [asdict(p) for p in points]}
+    train_env = None
     if points:
+        scenes = training_eval_scenes(log, points[0].n_episodes)
+        train_env = scenes.env_type
         result["sr5"] = sr5(points)
         result["last_training_eval"] = asdict(points[-1])
+        result["training_eval_scenes"] = {**asdict(scenes), "description": describe_scenes(scenes)}
     if final_eval is not None:
-        result["final"] = asdict(read_eval_info(final_eval))
+        final = read_eval_info(final_eval)
+        result["final"] = asdict(final)
+        if final_seed is not None:
+            scenes = EvalScenes(final_env or train_env, final_seed, final.n_episodes)
+            result["final_scenes"] = {**asdict(scenes), "description": describe_scenes(scenes)}
     return result
 
 
@@ -146,19 +221,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--plot", type=Path, help="write success against steps / minutes to this PNG")
     parser.add_argument("--json", type=Path, help="write the report as JSON here")
     parser.add_argument("--title", default="", help="plot title")
+    parser.add_argument("--final-seed", type=int, help="the --seed lerobot-eval ran with (its first episode's)")
+    parser.add_argument("--final-env", help="the --env.type lerobot-eval ran on (default: the training log's)")
     args = parser.parse_args(argv)
     if not args.log.is_file():
         parser.error(f"no such log file: {args.log}")
-    result = report(args.log, args.final_eval)
+    result = report(args.log, args.final_eval, args.final_seed, args.final_env)
     points = [EvalPoint(**p) for p in result["evaluations"]]
     for p in points:
         minutes = f"{p.train_minutes:6.1f} min" if p.train_minutes is not None else ""
         print(f"step {p.step:>6}  {minutes}  success {p.success:5.1f}% of {p.n_episodes}")
     if "sr5" in result:
         print(f"SR5 (mean of the {min(5, len(points))} best of {len(points)} evaluations): {result['sr5']:.1f}%")
+        print(f"  scenes of each evaluation during training: {result['training_eval_scenes']['description']}")
     if "final" in result:
         f = result["final"]
-        print(f"final (lerobot-eval): {f['success']:.1f}% of {f['n_episodes']} episodes")
+        where = result.get("final_scenes", {}).get("description", "scenes unknown: pass --final-seed")
+        print(f"final (lerobot-eval): {f['success']:.1f}% of {f['n_episodes']} episodes ({where})")
     if args.plot and points:
         print(f"plot: {plot_success(points, args.plot, args.title)}")
     if args.json:
