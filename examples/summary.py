@@ -69,7 +69,11 @@ def main() -> None:
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     dataset = LeRobotDataset(f"local/mw-{args.task}", root=data)
     latency = chunk_latency_ms(policy, ckpt, dataset)
-    curve = plot_success(points, out / "success_curve.png", f"PocketDP3-tiny on {args.task}") if points else None
+    curve_title = f"PocketDP3-tiny on {args.task}, " + (
+        f"seeds {train_scenes.seeds[0]}-{train_scenes.seeds[1]}" if train_scenes and train_scenes.seeds else "unseeded")
+    if train_scenes and uses_scene_streams(train_scenes.env_type):
+        curve_title += " (evaluation scenes)"
+    curve = plot_success(points, out / "success_curve.png", curve_title) if points else None
     points_xyz, image, title = load_frame(data, f"local/mw-{args.task}", 100)
     cloud = render_frame(points_xyz, image, out / "pointcloud.png", title)
 

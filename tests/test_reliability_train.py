@@ -26,7 +26,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, training_noise_seed
 from synthetic import write_synthetic_dataset
 
 BIN = Path(sys.executable).parent
@@ -103,8 +103,11 @@ def test_resume_ends_where_the_uninterrupted_run_ends(full_run, data):
     assert set(ta) == set(tb)
     assert int(tb["model/ema_step"]) == 2 * N  # the EMA kept counting from N
     assert any(k.startswith("model/ema.") for k in tb) and any(k.startswith("optimizer_state") for k in tb)
+    # The global torch generator is the one thing that differs: on resume lerobot-train restores it and then
+    # its data loader takes a draw from it (for worker seeds) that the uninterrupted run took before step 1.
+    # PocketDP3 draws its noise from a generator seeded by (seed, step) instead, so nothing else differs.
     different = [k for k in ta if not torch.equal(ta[k], tb[k])]
-    assert not different, different[:5]
+    assert different in ([], ["rng_state.safetensors/torch_rng_state"]), different[:5]
     assert _json(a, "scheduler_state.json") == _json(b, "scheduler_state.json")
     assert _json(a, "optimizer_param_groups.json") == _json(b, "optimizer_param_groups.json")
     # Steps N+1..2N log the same loss, gradient norm and learning rate as in the uninterrupted run.
@@ -215,7 +218,10 @@ def test_two_ranks_with_torchrun_train_checkpoint_and_draw_different_noise(data,
         assert torch.equal(a["rng"], b["rng"])
         # ... yet the ranks train on different noise and timesteps ...
         assert not torch.equal(a["noise"], b["noise"]) and not torch.equal(a["timesteps"], b["timesteps"])
-        # ... namely the two halves of one draw for the effective batch of 8.
-        torch.set_rng_state(a["rng"])
-        noise = torch.randn((2 * a["b"], *a["noise"].shape[1:]))
+    for step, (a, b) in enumerate(zip(r0, r1, strict=True)):
+        # ... namely the two halves of one draw for the effective batch of 8 (the run's seed is 7).
+        g = torch.Generator().manual_seed(training_noise_seed(7, step))
+        noise = torch.randn((2 * a["b"], *a["noise"].shape[1:]), generator=g)
+        timesteps = torch.randint(0, 100, (2 * a["b"],), generator=g)
         torch.testing.assert_close(torch.cat([a["noise"], b["noise"]]), noise, rtol=0, atol=0)
+        assert torch.equal(torch.cat([a["timesteps"], b["timesteps"]]), timesteps)

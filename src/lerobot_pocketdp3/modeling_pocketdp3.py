@@ -182,6 +182,17 @@ def distributed_rank_and_world() -> tuple[int, int]:
     return 0, 1
 
 
+def training_noise_seed(base_seed: int, step: int) -> int:
+    """The seed of the diffusion noise and timesteps of training step `step` (0-based) of a run seeded `base_seed`."""
+    return (base_seed * 0x9E3779B97F4A7C15 + step) % (2**63)
+
+
+def _forget_host_counters(module: nn.Module, incompatible_keys) -> None:
+    """load_state_dict post-hook: the host copies of `ema_step` are re-read from the loaded buffer."""
+    module._ema_step_host = None
+    module._train_step_host = None
+
+
 def make_noise_scheduler(config: PocketDP3Config) -> DDIMScheduler:
     return DDIMScheduler(
         num_train_timesteps=config.num_train_timesteps,
@@ -359,7 +370,10 @@ class PocketDP3Policy(PreTrainedPolicy):
         # A host copy of `ema_step`, so that update() does not read the device buffer (a sync) every step;
         # cleared when a state dict is loaded.
         self._ema_step_host: int | None = None
-        self.register_load_state_dict_post_hook(lambda module, keys: setattr(module, "_ema_step_host", None))
+        # Training forward calls so far (the step whose noise is drawn next), restored from `ema_step` on load.
+        self._train_step_host: int | None = None
+        self._noise_generators: dict[torch.device, torch.Generator] = {}
+        self.register_load_state_dict_post_hook(_forget_host_counters)
         self._queues: dict[str, deque] = {}
         self.reset()
 
@@ -413,8 +427,30 @@ class PocketDP3Policy(PreTrainedPolicy):
         check_observation(batch, self.config, step_dims=2, check_finite=check_finite)
         check_action(batch, self.config, check_finite=check_finite)
         self._checked_training_batches += int(check_finite)
+        if generator is None:
+            generator = self._training_generator(batch[ACTION].device)
         loss = self.model.compute_loss(batch, self.noise_scheduler, generator=generator)
         return loss, {}
+
+    def _training_generator(self, device: torch.device) -> torch.Generator:
+        """The generator of this training step's noise and timesteps, seeded from (torch seed, step).
+
+        Seeding each step from the run's seed (``torch.initial_seed()``, which lerobot-train sets from ``--seed``)
+        and the step count makes the draws a function of the step alone: a resumed run draws what the
+        uninterrupted one drew (the global generator would not do: lerobot-train's data loader takes a draw from
+        it after restoring it on resume), and nothing else that uses the global generator shifts them. The step
+        count is kept on the host and restored from ``ema_step`` with the checkpoint (without EMA a resumed run
+        counts from 0). Ranks differ by the slice each takes (:meth:`PocketDP3Model.compute_loss`).
+        """
+        if self._train_step_host is None:  # once per policy object (and after a load)
+            self._train_step_host = int(self.ema_step) if self.ema is not None else 0
+        step = self._train_step_host
+        if self.training:
+            self._train_step_host += 1
+        generator = self._noise_generators.get(device)
+        if generator is None:
+            generator = self._noise_generators[device] = torch.Generator(device=device)
+        return generator.manual_seed(training_noise_seed(torch.initial_seed(), step))
 
     # ---- Inference -------------------------------------------------------------------------------
 
