@@ -43,3 +43,16 @@ def test_unseeded_resets_stay_in_their_stream(stream):
     again = np.random.default_rng(123)
     assert [simulator_seed(None, stream, again) for _ in range(200)] == drawn
     assert simulator_seed(5, stream, rng) == scene_seed(5, stream)
+
+
+def test_an_env_config_cannot_ask_for_the_demo_stream():
+    """Every env LeRobot builds (lerobot-train, lerobot-eval) draws evaluation scenes: the config has no stream."""
+    import dataclasses
+
+    from lerobot_pocketdp3.envs import MetaWorldPointCloudEnvConfig
+    from lerobot_pocketdp3.envs.metaworld import MetaWorldPointCloudEnvFactory
+
+    cfg = MetaWorldPointCloudEnvConfig(task="reach-v3")
+    assert "scene_stream" not in {f.name for f in dataclasses.fields(cfg)} and "scene_stream" not in cfg.gym_kwargs
+    env = MetaWorldPointCloudEnvFactory("reach-v3", tuple(sorted(cfg.gym_kwargs.items())))()
+    assert env.unwrapped.scene_stream == EVAL_STREAM
