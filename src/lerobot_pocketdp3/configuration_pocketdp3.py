@@ -69,7 +69,13 @@ class PocketDP3Config(PreTrainedConfig):
         scheduler_name: diffusers learning-rate schedule name.
         scheduler_warmup_steps: Learning-rate warm-up steps.
         optimizer_grad_clip_norm: Gradient-norm clipping threshold that lerobot-train applies (0 disables it).
-            LeRobot's AdamW preset clips at 10; the official DP3 and PocketDP3 code never clips.
+            LeRobot's AdamW preset clips at 10; the official DP3 and PocketDP3 code never clips. Kept at 10, on
+            evidence: in a real run (tiny, bf16, batch 64, the demo's button-press-topdown-v3 data, lerobot-train
+            with --log_freq=1) the gradient norm before clipping was at most 3.25 over the first 150 steps
+            (median 1.39, falling to 0.38-0.89 by steps 101-150), and its 50-step means stayed at 0.32-2.7 over
+            all 1500 steps of the demo. So the clip never engaged: training is exactly the official unclipped
+            one (the clip factor is min(1, 10 / norm) = 1), and the threshold only caps a rare outlier batch.
+            Set 0 to match the official code in that case too.
         check_finite_every_step: Check every training batch for NaN and inf. Off (the default), only the first
             two training batches of a run and every inference call are checked: the check reads a value back
             from the device, which on a GPU stalls the training step until the device catches up.
