@@ -228,7 +228,7 @@ class PocketDP3Model(nn.Module):
         cond = self.encode(batch)
         # LeRobot seeds every rank alike, so each rank draws the noise and timesteps of all `world` ranks and
         # keeps its own slice: ranks never share a draw, and the union is what one process would draw for
-        # the effective batch. One process (world 1) draws exactly as before.
+        # the effective batch. One process (world 1) draws its own batch only.
         rank, world = distributed_rank_and_world()
         mine = slice(rank * b, (rank + 1) * b)
         noise = torch.randn((world * b, *actions.shape[1:]), device=actions.device, dtype=actions.dtype,
