@@ -3,6 +3,7 @@
 import argparse
 import json
 import logging
+import os
 import statistics
 import time
 from pathlib import Path
@@ -12,7 +13,16 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_pocketdp3.envs import env_type_for
-from lerobot_pocketdp3.metrics import parse_train_log, plot_success, read_eval_info, sr5
+from lerobot_pocketdp3.metrics import (
+    EvalScenes,
+    describe_scenes,
+    parse_train_log,
+    plot_success,
+    read_eval_info,
+    sr5,
+    training_eval_scenes,
+    uses_scene_streams,
+)
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters
 from lerobot_pocketdp3.viz import load_frame, render_frame
 
@@ -38,6 +48,8 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--task", required=True)
     p.add_argument("--seconds", default="", help="stage=seconds,... measured by the caller")
+    p.add_argument("--eval-seed", type=int, default=int(os.environ.get("SEED", 1000)),
+                   help="the --seed of the final lerobot-eval (examples/evaluate.sh: $SEED, default 1000)")
     args = p.parse_args()
     out = args.out
     ckpt = out / "train" / "checkpoints" / "last" / "pretrained_model"
@@ -45,12 +57,24 @@ def main() -> None:
     seconds = dict(kv.split("=") for kv in args.seconds.split(",") if kv)
 
     final = read_eval_info(out / "eval" / "eval_info.json")
-    points = parse_train_log(Path(f"{out / 'train'}.log"))
+    log = Path(f"{out / 'train'}.log")
+    points = parse_train_log(log)
+    train_scenes = training_eval_scenes(log, points[0].n_episodes) if points else None
+    final_scenes = EvalScenes(train_scenes.env_type if train_scenes else env_type_for(args.task), args.eval_seed,
+                              final.n_episodes)
+    collection = json.loads((data / "meta" / "pocketdp3_collection.json").read_text())
+    demo_seeds = collection["episode_seeds"]
+    demo_scenes = (f"{len(demo_seeds)} {collection.get('scene_stream', 'unknown')}-stream scenes, seeds "
+                   f"{min(demo_seeds)}-{max(demo_seeds)}")
     policy = PocketDP3Policy.from_pretrained(ckpt)
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     dataset = LeRobotDataset(f"local/mw-{args.task}", root=data)
     latency = chunk_latency_ms(policy, ckpt, dataset)
-    curve = plot_success(points, out / "success_curve.png", f"PocketDP3-tiny on {args.task}") if points else None
+    curve_title = f"PocketDP3-tiny on {args.task}, " + (
+        f"seeds {train_scenes.seeds[0]}-{train_scenes.seeds[1]}" if train_scenes and train_scenes.seeds else "unseeded")
+    if train_scenes and uses_scene_streams(train_scenes.env_type):
+        curve_title += " (evaluation scenes)"
+    curve = plot_success(points, out / "success_curve.png", curve_title) if points else None
     points_xyz, image, title = load_frame(data, f"local/mw-{args.task}", 100)
     cloud = render_frame(points_xyz, image, out / "pointcloud.png", title)
 
@@ -58,7 +82,10 @@ def main() -> None:
         "task": args.task,
         "success_rate": final.success,
         "eval_episodes": final.n_episodes,
+        "eval_scenes": describe_scenes(final_scenes),
         "sr5_during_training": sr5(points) if points else None,
+        "training_eval_scenes": describe_scenes(train_scenes) if train_scenes else None,
+        "demo_scenes": demo_scenes,
         "training_curve": [(pt.step, pt.success, pt.train_minutes) for pt in points],
         "parameters": count_parameters(policy),
         "ms_per_action_chunk": latency,
@@ -71,12 +98,15 @@ def main() -> None:
     print()
     print("=" * 72)
     suite = "Adroit" if env_type_for(args.task) == "adroit_pointcloud" else "MetaWorld"
-    print(f"PocketDP3-tiny on {suite} {args.task}  (10 demos, CPU)")
-    print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes")
+    print(f"PocketDP3-tiny on {suite} {args.task}  ({len(demo_seeds)} demos, CPU)")
+    kept_apart = uses_scene_streams(final_scenes.env_type)
+    print(f"  demos: {demo_scenes}" + ("; no evaluation below can start from one of them" if kept_apart else ""))
+    print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes "
+          f"({describe_scenes(final_scenes)})")
     if points:
         curve_txt = ", ".join(f"{pt.step}: {pt.success:.0f}%" for pt in points)
         best = min(5, len(points))
-        print(f"  during training ({points[0].n_episodes} episodes each): {curve_txt}; "
+        print(f"  during training ({describe_scenes(train_scenes)}, each time): {curve_txt}; "
               f"mean of the {best} best (SR5 with {len(points)} evaluations): {sr5(points):.0f}%")
     print(f"  parameters: {count_parameters(policy):,} ({count_parameters(policy) / 1e6:.2f}M)")
     print(f"  latency: {latency:.1f} ms per action chunk of {policy.config.n_action_steps} actions "

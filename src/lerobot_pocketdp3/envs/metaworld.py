@@ -41,7 +41,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
 
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task  # noqa: E402
-from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, scene_seed  # noqa: E402
+from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, scene_seed, simulator_seed  # noqa: E402
 from lerobot_pocketdp3.pointcloud import (  # noqa: E402
     DEFAULT_MIN_POINTS,
     CameraIntrinsics,
@@ -263,9 +263,9 @@ class MetaWorldPointCloudEnv(gym.Env):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         sim = self._ensure_sim()
-        if seed is not None:
-            # MetaWorld's reset ignores its seed argument; the stream keeps demo and eval scenes apart.
-            sim.env.seed(scene_seed(seed, self.scene_stream))
+        # MetaWorld's reset ignores its seed argument; the stream keeps demo and eval scenes apart, and an
+        # unseeded reset draws its scene from the stream too (never the simulator's own next draw).
+        sim.env.seed(simulator_seed(seed, self.scene_stream, self.np_random))
         self._raw_obs, _ = sim.env.reset()
         sim._mujoco.mj_forward(sim.env.model, sim.env.data)  # some tasks move bodies in reset
         self._steps = 0
@@ -278,7 +278,11 @@ class MetaWorldPointCloudEnv(gym.Env):
             raise RuntimeError(f"{self.task}: call reset() before step() (and after an episode ends)")
         act = np.asarray(action, dtype=np.float64).reshape(-1)
         if act.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},), got {np.shape(action)}")
+            raise ValueError(
+                f"{self.task}: action must have shape ({ACTION_DIM},), got {np.shape(action)}: a policy trained on a "
+                f"dataset whose action dimension is not {ACTION_DIM} cannot act in this env; train on demos "
+                "collected from it (lerobot-pocketdp3-collect)"
+            )
         if not np.all(np.isfinite(act)):
             raise ValueError(f"action must be finite, got {act.tolist()}")
         raw_obs, reward, _, _, mw_info = self._sim.env.step(np.clip(act, -1.0, 1.0))
