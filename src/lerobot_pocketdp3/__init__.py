@@ -4,9 +4,9 @@ Importing this package registers the `pocketdp3` policy config and the `metaworl
 """
 
 from .configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
-from .processor_pocketdp3 import PointCloudBatchStep  # registers the processor step for loading
+from .processor_pocketdp3 import DepthToPointCloudStep, PointCloudBatchStep  # registers the steps for loading
 
-__all__ = ["OBS_POINTCLOUD", "PocketDP3Config", "PointCloudBatchStep"]
+__all__ = ["OBS_POINTCLOUD", "DepthToPointCloudStep", "PocketDP3Config", "PointCloudBatchStep"]
 
 from . import fast_loading
 

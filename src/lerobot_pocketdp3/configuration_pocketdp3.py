@@ -1,10 +1,10 @@
 """Configuration of PocketDP3, registered with LeRobot as policy type ``pocketdp3``."""
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.configs.types import FeatureType
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
@@ -68,6 +68,21 @@ class PocketDP3Config(PreTrainedConfig):
         optimizer_weight_decay: AdamW weight decay (1e-8 on Adroit and MetaWorld, 1e-6 on RoboTwin).
         scheduler_name: diffusers learning-rate schedule name.
         scheduler_warmup_steps: Learning-rate warm-up steps.
+        depth_key: Depth observation to turn into `observation.pointcloud` by the processor step
+            `pocketdp3_depth_to_pointcloud` (e.g. "observation.images.top_depth", as lerobot-record names a
+            RealSense's depth). None (default): the data already holds point clouds.
+        depth_camera_file: Camera file (intrinsics, depth scale, camera-to-base pose; see
+            `lerobot_pocketdp3.camera`). None takes the calibration stored with `depth_key` in the dataset.
+        depth_camera: The camera file's content, filled from `depth_camera_file` or the dataset and saved
+            with the checkpoint (a rollout needs no camera file).
+        depth_box: Workspace crop box in the robot base frame, metres: (x_min, y_min, z_min, x_max, y_max,
+            z_max). Required with `depth_key`; it also gives the point cloud's MIN_MAX normalisation.
+        depth_n_points: Points per cloud made from depth.
+        depth_pixel_stride: Keep every n-th depth pixel in each direction before back-projection.
+        depth_max_points_before_fps: At most this many cropped points go to farthest point sampling.
+        depth_float_unit: Unit of float depth: "mm" (LeRobot's dataset reader) or "m". Integer depth is raw
+            camera units times the camera file's depth scale.
+        depth_min_points: Fewest points the box may keep before a depth frame is refused.
     """
 
     variant: Literal["tiny", "base"] = "tiny"
@@ -125,6 +140,17 @@ class PocketDP3Config(PreTrainedConfig):
     scheduler_name: str = "cosine"
     scheduler_warmup_steps: int = 500
 
+    # Depth camera -> point cloud (processor step `pocketdp3_depth_to_pointcloud`), on when depth_key is set.
+    depth_key: str | None = None
+    depth_camera_file: str | None = None
+    depth_camera: dict[str, Any] | None = None
+    depth_box: tuple[float, ...] | None = None
+    depth_n_points: int = 512
+    depth_pixel_stride: int = 4
+    depth_max_points_before_fps: int = 2048
+    depth_float_unit: str = "mm"
+    depth_min_points: int = 32
+
     def __post_init__(self):
         super().__post_init__()
         if self.variant not in VARIANT_HIDDEN_SIZE:
@@ -175,6 +201,59 @@ class PocketDP3Config(PreTrainedConfig):
                              f"{self.ema_max_decay=}, {self.ema_power=}")
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = max(self.horizon - self.n_action_steps - self.n_obs_steps + 1, 0)
+        self._check_depth_fields()
+
+    # ---- the depth step ------------------------------------------------------------------------------
+
+    def _check_depth_fields(self) -> None:
+        if self.depth_key is None:
+            return
+        from .camera import CameraCalibration
+        from .depth import box_from_values
+        from .pointcloud import DEPTH_UNITS
+
+        if self.depth_box is None:
+            raise ValueError(f"`depth_key={self.depth_key!r}` needs a workspace crop box in the robot base frame: "
+                             "--policy.depth_box='[x_min, y_min, z_min, x_max, y_max, z_max]' (metres)")
+        self.depth_box = tuple(float(v) for v in self.depth_box)
+        box_from_values(self.depth_box)
+        if self.depth_float_unit not in DEPTH_UNITS:
+            raise ValueError(f"`depth_float_unit` must be one of {sorted(DEPTH_UNITS)}, got "
+                             f"{self.depth_float_unit=}")
+        for name in ("depth_n_points", "depth_pixel_stride", "depth_max_points_before_fps", "depth_min_points"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"`{name}` must be a positive integer, got {name}={value!r}")
+        if self.depth_camera is None and self.depth_camera_file:
+            self.depth_camera = CameraCalibration.load(self.depth_camera_file).to_dict()
+        if self.depth_camera is not None:
+            CameraCalibration.from_dict(self.depth_camera, source="--policy.depth_camera").pose()
+
+    def set_dataset_feature_metadata(self, features: dict[str, dict]) -> None:
+        """Called by LeRobot's make_policy with the dataset's features: takes the depth camera's calibration."""
+        if self.depth_key is None or self.depth_camera is not None:
+            return
+        from .camera import read_dataset_calibration
+
+        calib = read_dataset_calibration(features, self.depth_key)
+        if calib is not None:
+            calib.pose()  # a calibration without an extrinsic pose cannot make points in the base frame
+            self.depth_camera = calib.to_dict()
+
+    def _add_depth_pointcloud_feature(self) -> None:
+        """With a depth step, the policy reads the point cloud it makes: (depth_n_points, 3), typed STATE."""
+        if self.depth_camera is None:
+            raise ValueError(
+                f"`depth_key={self.depth_key!r}` needs the depth camera's calibration: pass "
+                "--policy.depth_camera_file=camera.json, record with `--robot.cameras=... type: "
+                "intelrealsense_calibrated`, or write it into the dataset with `python -m lerobot_pocketdp3.calibrate`"
+            )
+        inputs = dict(self.input_features or {})
+        if self.depth_key not in inputs:
+            raise ValueError(f"`depth_key={self.depth_key!r}` is not an input feature; the inputs are "
+                             f"{sorted(inputs)}")
+        inputs[OBS_POINTCLOUD] = PolicyFeature(type=FeatureType.STATE, shape=(self.depth_n_points, 3))
+        self.input_features = inputs
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(
@@ -197,6 +276,8 @@ class PocketDP3Config(PreTrainedConfig):
         return self.pointcloud_feature.shape[-1] if self.use_pc_color else 3
 
     def validate_features(self) -> None:
+        if self.depth_key is not None:
+            self._add_depth_pointcloud_feature()
         pc = self.pointcloud_feature
         if pc is None:
             raise ValueError(

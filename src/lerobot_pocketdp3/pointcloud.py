@@ -48,12 +48,17 @@ __all__ = [
     "CameraPose",
     "CropBox",
     "PointCloudPipeline",
+    "DEPTH_UNITS",
     "camera_rays",
     "crop_to_box",
+    "depth_in_metres",
     "depth_to_camera_points",
     "depth_to_world_points",
     "farthest_point_sampling",
     "sample_fixed_size",
+    "stride_depth",
+    "stride_intrinsics",
+    "thin_points",
 ]
 
 DEFAULT_MIN_POINTS = 32
@@ -342,3 +347,79 @@ class PointCloudPipeline:
     def __call__(self, depth: NDArray) -> FloatArray:
         """(H, W) metric depth -> (n_points, 3) float32 world points."""
         return self.sample(self.crop(self.world_points(depth)))
+
+
+# -- Real depth cameras: units and cheap reductions before farthest point sampling -----------------
+
+DEPTH_UNITS: dict[str, float] = {"m": 1.0, "mm": 1e-3}
+"""Metres per unit of the float depth units a LeRobot dataset can hold (its reader gives "mm" by default)."""
+
+
+def depth_in_metres(depth: NDArray, *, float_unit: str = "mm", depth_scale: float = 1e-3) -> FloatArray:
+    """Depth of any LeRobot source -> float32 metres, same shape.
+
+    Args:
+        depth: integer depth (raw camera units, e.g. a RealSense's uint16) or float depth in
+            ``float_unit``. 0 stays 0 ("no measurement").
+        float_unit: unit of float depth: "mm" (LeRobot's dataset reader, the default) or "m".
+        depth_scale: metres per raw unit of integer depth (a D4xx's 0.001, an L515's 0.00025).
+    """
+    arr = np.asarray(depth)
+    if np.issubdtype(arr.dtype, np.integer):
+        if not depth_scale > 0:
+            raise ValueError(f"depth_scale must be positive (metres per raw depth unit), got {depth_scale}")
+        return arr.astype(np.float32) * np.float32(depth_scale)
+    if float_unit not in DEPTH_UNITS:
+        raise ValueError(f"float depth unit must be one of {sorted(DEPTH_UNITS)}, got {float_unit!r}")
+    out = arr.astype(np.float32, copy=False)
+    return out if float_unit == "m" else out * np.float32(DEPTH_UNITS[float_unit])
+
+
+def _stride_offset(stride: int) -> int:
+    return stride // 2
+
+
+def stride_intrinsics(intrinsics: CameraIntrinsics, stride: int) -> CameraIntrinsics:
+    """Intrinsics of the image :func:`stride_depth` keeps: every ``stride``-th pixel, block centres.
+
+    Pixel (i, j) of the strided image is pixel (s*i + o, s*j + o) of the full one, o = s // 2, so
+    ``f' = f / s`` and ``c' = (c - o) / s``. ``stride=1`` returns the intrinsics unchanged.
+    """
+    if stride < 1:
+        raise ValueError(f"pixel stride must be >= 1, got {stride}")
+    if stride == 1:
+        return intrinsics
+    o = _stride_offset(stride)
+    return CameraIntrinsics(
+        fx=intrinsics.fx / stride,
+        fy=intrinsics.fy / stride,
+        cx=(intrinsics.cx - o) / stride,
+        cy=(intrinsics.cy - o) / stride,
+        width=len(range(o, intrinsics.width, stride)),
+        height=len(range(o, intrinsics.height, stride)),
+    )
+
+
+def stride_depth(depth: NDArray, stride: int) -> NDArray:
+    """Every ``stride``-th pixel of a (..., H, W) depth image (a view), matching :func:`stride_intrinsics`."""
+    if stride < 1:
+        raise ValueError(f"pixel stride must be >= 1, got {stride}")
+    if stride == 1:
+        return depth
+    o = _stride_offset(stride)
+    return depth[..., o::stride, o::stride]
+
+
+def thin_points(points: NDArray, max_points: int) -> NDArray:
+    """At most ``max_points`` of (K, 3) points, evenly spaced in their order (deterministic, no copy when K fits).
+
+    A cheap reduction before farthest point sampling: FPS costs grow with K, and points in pixel
+    order that are evenly spaced cover the image evenly.
+    """
+    if max_points < 1:
+        raise ValueError(f"max_points must be >= 1, got {max_points}")
+    k = len(points)
+    if k <= max_points:
+        return points
+    idx = (np.arange(max_points, dtype=np.int64) * k) // max_points
+    return points[idx]

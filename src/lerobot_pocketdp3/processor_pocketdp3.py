@@ -1,11 +1,12 @@
-"""Pre- and post-processors of PocketDP3: LeRobot's default steps plus batching of point clouds."""
+"""Pre- and post-processors of PocketDP3: LeRobot's default steps, depth -> point cloud, batching of point clouds."""
 
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
-from lerobot.configs.types import PipelineFeatureType, PolicyFeature
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
     ObservationProcessorStep,
     PolicyAction,
@@ -15,6 +16,122 @@ from lerobot.processor import (
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
 from .configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="pocketdp3_depth_to_pointcloud")
+class DepthToPointCloudStep(ObservationProcessorStep):
+    """Replaces a depth observation with `observation.pointcloud` (..., N, 3) in the robot base frame.
+
+    Runs :class:`lerobot_pocketdp3.depth.DepthToPointCloud`; its whole configuration (the camera file
+    included) is saved with the policy's preprocessor, so a checkpoint converts depth on any machine.
+
+    Args:
+        depth_key: the depth observation, e.g. "observation.images.top_depth".
+        camera: the camera file's content (intrinsics, depth scale, camera-to-base pose).
+        box: crop box (x_min, y_min, z_min, x_max, y_max, z_max), robot base frame, metres.
+        n_points: points per cloud.
+        pixel_stride: keep every n-th pixel in each direction before back-projection.
+        max_points_before_fps: at most this many cropped points reach farthest point sampling.
+        float_unit: unit of float depth, "mm" (LeRobot's dataset reader) or "m".
+        min_points: fewest points the box may keep before a frame is refused.
+        keep_depth: leave the depth observation in place (default: drop it once converted).
+    """
+
+    depth_key: str = ""
+    camera: dict[str, Any] = field(default_factory=dict)
+    box: list[float] = field(default_factory=list)
+    n_points: int = 512
+    pixel_stride: int = 4
+    max_points_before_fps: int = 2048
+    float_unit: str = "mm"
+    min_points: int = 32
+    keep_depth: bool = False
+
+    def __post_init__(self) -> None:
+        from .camera import CameraCalibration
+        from .depth import DepthToPointCloud, box_from_values
+
+        if not self.depth_key:
+            raise ValueError("DepthToPointCloudStep needs `depth_key`, the depth observation to convert")
+        if not self.camera:
+            raise ValueError(f"DepthToPointCloudStep for {self.depth_key!r} needs `camera`, a camera file's content")
+        self.box = [float(v) for v in self.box]
+        self.converter = DepthToPointCloud(
+            calibration=CameraCalibration.from_dict(self.camera, source=f"the camera of {self.depth_key!r}"),
+            box=box_from_values(self.box),
+            n_points=self.n_points,
+            pixel_stride=self.pixel_stride,
+            max_points_before_fps=self.max_points_before_fps,
+            float_unit=self.float_unit,
+            min_points=self.min_points,
+            name=self.depth_key,
+        )
+
+    @classmethod
+    def from_config(cls, config: PocketDP3Config) -> "DepthToPointCloudStep":
+        return cls(
+            depth_key=config.depth_key,
+            camera=dict(config.depth_camera or {}),
+            box=list(config.depth_box or ()),
+            n_points=config.depth_n_points,
+            pixel_stride=config.depth_pixel_stride,
+            max_points_before_fps=config.depth_max_points_before_fps,
+            float_unit=config.depth_float_unit,
+            min_points=config.depth_min_points,
+        )
+
+    @property
+    def last_timings_ms(self) -> dict[str, float]:
+        """Stage times (ms) of the last call: units, backproject, crop, thin, fps."""
+        return self.converter.last_timings_ms
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if self.depth_key not in observation:
+            if OBS_POINTCLOUD in observation:
+                return observation  # already converted (e.g. a baked dataset)
+            raise KeyError(
+                f"the depth step expects {self.depth_key!r} in the observation, got keys {sorted(observation)}; "
+                "pass --rename_map to map the camera's key, or fix --policy.depth_key"
+            )
+        depth = observation[self.depth_key]
+        points = torch.from_numpy(self.converter(depth))
+        if isinstance(depth, torch.Tensor) and depth.device.type != "cpu":
+            points = points.to(depth.device)
+        observation[OBS_POINTCLOUD] = points
+        if not self.keep_depth:
+            del observation[self.depth_key]
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "depth_key": self.depth_key,
+            "camera": self.camera,
+            "box": list(self.box),
+            "n_points": self.n_points,
+            "pixel_stride": self.pixel_stride,
+            "max_points_before_fps": self.max_points_before_fps,
+            "float_unit": self.float_unit,
+            "min_points": self.min_points,
+            "keep_depth": self.keep_depth,
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        obs = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
+        if self.depth_key in obs and not self.keep_depth:
+            del obs[self.depth_key]
+        obs[OBS_POINTCLOUD] = PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 3))
+        return {**features, PipelineFeatureType.OBSERVATION: obs}
+
+
+def pointcloud_stats_from_box(box: list[float] | tuple[float, ...]) -> dict[str, torch.Tensor]:
+    """MIN_MAX stats (3,) per axis of clouds cropped to ``box``: every point lies inside it by construction."""
+    vals = torch.tensor([float(v) for v in box], dtype=torch.float32)
+    return {"min": vals[:3].clone(), "max": vals[3:].clone()}
 
 
 @dataclass
@@ -53,13 +170,22 @@ def make_pocketdp3_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """Rename -> batch (states, images, point clouds) -> device -> normalise; unnormalise -> cpu.
+    """Rename -> [depth -> point cloud] -> batch (states, images, point clouds) -> device -> normalise;
+    unnormalise -> cpu.
 
     The point cloud is a STATE feature whose stats are per xyz axis, shape (C,), so MIN_MAX maps each
-    axis to [-1, 1] (DP3's normalisation), broadcast over steps and points.
+    axis to [-1, 1] (DP3's normalisation), broadcast over steps and points. With `config.depth_key` the
+    depth step makes the cloud, and its stats are the crop box's bounds (a dataset of depth frames has none).
     """
+    depth_steps = []
+    if config.depth_key is not None:
+        depth_step = DepthToPointCloudStep.from_config(config)
+        depth_steps.append(depth_step)
+        if dataset_stats is not None and OBS_POINTCLOUD not in dataset_stats:
+            dataset_stats = {**dataset_stats, OBS_POINTCLOUD: pointcloud_stats_from_box(depth_step.box)}
     s = make_default_policy_processor_steps(config, dataset_stats)
     return make_policy_processor_pipelines(
-        input_steps=[s.rename_observations, s.add_batch_dim, PointCloudBatchStep(), s.to_device, s.normalize],
+        input_steps=[s.rename_observations, *depth_steps, s.add_batch_dim, PointCloudBatchStep(), s.to_device,
+                     s.normalize],
         output_steps=[s.unnormalize, s.to_cpu],
     )

@@ -1,0 +1,221 @@
+"""A depth frame from a real camera (or a LeRobot dataset, or a simulator) -> a fixed-size point cloud.
+
+:class:`DepthToPointCloud` is the whole conversion, built on :mod:`lerobot_pocketdp3.pointcloud` (the one
+implementation the sim envs share). The processor step ``pocketdp3_depth_to_pointcloud``
+(:class:`lerobot_pocketdp3.processor_pocketdp3.DepthToPointCloudStep`) wraps it for LeRobot's pipelines, and
+``python -m lerobot_pocketdp3.convert`` bakes a dataset with it.
+
+Stages per frame (timed, :attr:`DepthToPointCloud.last_timings_ms`):
+
+1. ``units``: every ``pixel_stride``-th pixel (block centres) converted to metres; the frame is refused
+   when no pixel is valid or when the median depth is implausible (a wrong unit);
+2. ``backproject``: the kept pixels through the (strided) intrinsics and the camera-to-base pose;
+3. ``crop``: the workspace box;
+4. ``thin``: at most ``max_points_before_fps`` points, evenly spaced in pixel order (cheap);
+5. ``fps``: farthest point sampling to ``n_points`` (the few-points rule of :mod:`~lerobot_pocketdp3.pointcloud`).
+
+Inputs (any of): LeRobot's decoded float millimetres (the dataset reader's default), raw integer depth in
+the camera's units (uint16 from a RealSense, times ``depth_scale``), or float metres (``float_unit="m"``);
+shaped (H, W), (H, W, 1) or (1, H, W), with any leading batch / time axes: (..., H, W), (..., H, W, 1),
+(..., 1, H, W). The output is (..., n_points, 3) float32 in the robot base frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lerobot_pocketdp3.camera import CameraCalibration
+from lerobot_pocketdp3.pointcloud import (
+    DEFAULT_MIN_POINTS,
+    DEPTH_UNITS,
+    CameraIntrinsics,
+    CameraPose,
+    CropBox,
+    camera_rays,
+    crop_to_box,
+    depth_in_metres,
+    depth_to_world_points,
+    sample_fixed_size,
+    stride_depth,
+    stride_intrinsics,
+    thin_points,
+)
+
+__all__ = ["PLAUSIBLE_MEDIAN_DEPTH_M", "STAGES", "DepthToPointCloud", "box_from_values", "frame_layout"]
+
+STAGES = ("units", "backproject", "crop", "thin", "fps")
+PLAUSIBLE_MEDIAN_DEPTH_M = (0.03, 20.0)
+"""A frame whose median valid depth (metres) falls outside this range has the wrong unit or scale."""
+
+
+def box_from_values(values: Sequence[float]) -> CropBox:
+    """A crop box from six numbers ``(x_min, y_min, z_min, x_max, y_max, z_max)`` (robot base frame, metres)."""
+    vals = [float(v) for v in values]
+    if len(vals) != 6:
+        raise ValueError(f"a crop box needs 6 values (x_min, y_min, z_min, x_max, y_max, z_max), got {len(vals)}")
+    return CropBox(low=tuple(vals[:3]), high=tuple(vals[3:]))
+
+
+def frame_layout(shape: tuple[int, ...], height: int, width: int) -> tuple[tuple[int, ...], str]:
+    """Leading axes and layout ("hw", "hw1" or "1hw") of a depth array of ``shape`` for an H x W camera.
+
+    Raises ValueError naming the shapes accepted when ``shape`` holds no H x W frame.
+    """
+    if len(shape) >= 3 and tuple(shape[-3:]) == (height, width, 1):
+        return tuple(shape[:-3]), "hw1"
+    if len(shape) >= 3 and tuple(shape[-3:]) == (1, height, width):
+        return tuple(shape[:-3]), "1hw"
+    if len(shape) >= 2 and tuple(shape[-2:]) == (height, width):
+        return tuple(shape[:-2]), "hw"
+    raise ValueError(
+        f"depth frame has shape {tuple(shape)} but the camera file's intrinsics are for (H, W) = ({height}, "
+        f"{width}); expected (H, W), (H, W, 1) or (1, H, W), batched or not: record at the calibrated "
+        "resolution or use the camera file of the camera and resolution that recorded the depth"
+    )
+
+
+@dataclass
+class DepthToPointCloud:
+    """Depth frames -> (..., n_points, 3) float32 points in the robot base frame (see the module docstring).
+
+    Args:
+        calibration: the camera file (intrinsics, depth scale and a camera-to-base pose).
+        box: the workspace crop box in the robot base frame.
+        n_points: points per cloud (N).
+        pixel_stride: keep every ``pixel_stride``-th pixel in each direction before back-projection
+            (4 on a 640 x 480 frame keeps 160 x 120, about DP3's 128 x 128); 1 keeps every pixel.
+        max_points_before_fps: at most this many cropped points reach farthest point sampling.
+        float_unit: the unit of float depth, "mm" (LeRobot's reader) or "m"; integer depth is always raw
+            units times the camera's depth scale.
+        min_points: fewest points the box may keep before a frame is refused.
+        name: how errors name the depth source (e.g. the observation key).
+    """
+
+    calibration: CameraCalibration
+    box: CropBox
+    n_points: int = 512
+    pixel_stride: int = 4
+    max_points_before_fps: int = 2048
+    float_unit: str = "mm"
+    min_points: int = DEFAULT_MIN_POINTS
+    name: str = "depth"
+    last_timings_ms: dict[str, float] = field(default_factory=dict, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.calibration.has_pose:
+            self.calibration.pose()  # raises the error that says how to add one
+        for label, value in (("n_points", self.n_points), ("pixel_stride", self.pixel_stride),
+                             ("max_points_before_fps", self.max_points_before_fps), ("min_points", self.min_points)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{label} must be a positive integer, got {label}={value!r}")
+        if self.max_points_before_fps < self.n_points:
+            raise ValueError(f"max_points_before_fps ({self.max_points_before_fps}) must be at least n_points "
+                             f"({self.n_points})")
+        if self.float_unit not in DEPTH_UNITS:
+            raise ValueError(f"float_unit must be one of {sorted(DEPTH_UNITS)}, got {self.float_unit!r}")
+
+    # -- geometry, computed once ---------------------------------------------------------------------
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.calibration.intrinsics
+
+    @cached_property
+    def pose(self) -> CameraPose:
+        return self.calibration.pose()
+
+    @cached_property
+    def strided_intrinsics(self) -> CameraIntrinsics:
+        return stride_intrinsics(self.intrinsics, self.pixel_stride)
+
+    @cached_property
+    def rays(self) -> NDArray[np.float32]:
+        """(H', W', 3) unit-depth rays of the strided pixels."""
+        return camera_rays(self.strided_intrinsics)
+
+    # -- one frame -----------------------------------------------------------------------------------
+    def metres(self, frame: NDArray) -> NDArray[np.float32]:
+        """(H, W) depth in its source unit -> strided (H', W') float32 metres, checked for validity and unit."""
+        kept = stride_depth(np.asarray(frame), self.pixel_stride)
+        d = depth_in_metres(kept, float_unit=self.float_unit, depth_scale=self.calibration.depth_scale)
+        valid = d[np.isfinite(d) & (d > 0)]
+        if valid.size == 0:
+            raise ValueError(
+                f"{self.name}: the depth frame has no valid pixel (all zero, negative or not finite): check that "
+                "the camera streams depth (use_depth=true) and that this key holds the depth image"
+            )
+        median = float(np.median(valid[:: max(1, valid.size // 2048)]))
+        lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
+        if not lo <= median <= hi:
+            src = f"raw {np.asarray(frame).dtype} x depth_scale {self.calibration.depth_scale:g}" \
+                if np.issubdtype(np.asarray(frame).dtype, np.integer) else f"float read as {self.float_unit!r}"
+            raise ValueError(
+                f"{self.name}: median depth {median:.4g} m is not a plausible camera distance ({lo:g}-{hi:g} m); "
+                f"the depth unit is wrong ({src}): float depth from LeRobot's dataset reader is 'mm' "
+                "(set float_unit='m' / --policy.depth_float_unit=m for metres), integer depth needs the "
+                "camera's depth_scale in the camera file"
+            )
+        return d
+
+    def convert_frame(self, frame: NDArray, timings: dict[str, float] | None = None) -> NDArray[np.float32]:
+        """One (H, W) depth frame -> (n_points, 3) float32; adds stage times (seconds) to ``timings``."""
+        t0 = time.perf_counter()
+        d = self.metres(frame)
+        t1 = time.perf_counter()
+        points = depth_to_world_points(d, self.strided_intrinsics, self.pose, self.rays)
+        t2 = time.perf_counter()
+        cropped = crop_to_box(points, self.box)
+        t3 = time.perf_counter()
+        thinned = thin_points(cropped, self.max_points_before_fps)
+        t4 = time.perf_counter()
+        try:
+            out = sample_fixed_size(thinned, self.n_points, min_points=self.min_points, box=self.box)
+        except ValueError as err:
+            raise ValueError(
+                f"{self.name}: {err} ({len(points)} valid pixels back-projected; camera "
+                f"{self.calibration.serial or '(no serial)'}): check the pose in the camera file and the "
+                "crop box (--policy.depth_box)"
+            ) from err
+        t5 = time.perf_counter()
+        if timings is not None:
+            for stage, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
+                timings[stage] = timings.get(stage, 0.0) + dt
+        return out
+
+    def __call__(self, depth: Any) -> NDArray[np.float32]:
+        """Depth of any accepted shape (numpy or torch) -> (..., n_points, 3) float32 numpy."""
+        arr = _to_numpy(depth)
+        lead, layout = frame_layout(arr.shape, self.intrinsics.height, self.intrinsics.width)
+        h, w = self.intrinsics.height, self.intrinsics.width
+        frames = arr.reshape(-1, h, w)  # (F, H, W): every layout flattens to this without a copy
+        out = np.empty((len(frames), self.n_points, 3), dtype=np.float32)
+        timings: dict[str, float] = {}
+        for i, frame in enumerate(frames):
+            out[i] = self.convert_frame(frame, timings)
+        self.last_timings_ms = {k: 1e3 * v for k, v in timings.items()}
+        return out.reshape(*lead, self.n_points, 3)
+
+
+def _to_numpy(depth: Any) -> NDArray:
+    if isinstance(depth, np.ndarray):
+        return depth
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency
+        torch = None
+    if torch is not None and isinstance(depth, torch.Tensor):
+        t = depth.detach()
+        if t.device.type != "cpu":
+            t = t.cpu()
+        if t.dtype in (torch.uint16, torch.uint32):  # numpy conversion of torch's newer unsigned types
+            return t.to(torch.int32 if t.dtype == torch.uint16 else torch.int64).numpy()
+        if t.dtype in (torch.bfloat16, torch.float16):
+            t = t.float()
+        return t.numpy()
+    return np.asarray(depth)
