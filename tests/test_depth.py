@@ -41,6 +41,8 @@ def test_points_lie_on_the_block_top():
         ("float m", 1e-3, lambda c: depth_metres(c), "m"),
         ("raw uint16, D4xx scale 1 mm", 1e-3, lambda c: depth_raw(c), "mm"),
         ("raw uint16, L515 scale 0.25 mm", 2.5e-4, lambda c: depth_raw(c), "mm"),
+        # LeRobot records integer depth as millimetres: an L515's raw units come back as float "mm".
+        ("L515 raw units read back by LeRobot as float mm", 2.5e-4, lambda c: depth_raw(c).astype(np.float32), "mm"),
     ],
 )
 def test_every_unit_gives_the_same_cloud(name, depth_scale, make, float_unit):
@@ -155,13 +157,13 @@ def depth_policy_config(**kwargs) -> PocketDP3Config:
     kwargs.setdefault("depth_camera", calibration().to_dict())
     return PocketDP3Config(
         input_features=inputs, output_features={"action": PolicyFeature(FeatureType.ACTION, (6,))},
-        device="cpu", depth_key=KEY, depth_box=BOX, depth_n_points=128, **kwargs,
+        device="cpu", depth_key=KEY, **{"depth_box": BOX, "depth_n_points": 128, **kwargs},
     )
 
 
 def test_config_errors_and_feature():
     with pytest.raises(ValueError, match="needs a workspace crop box"):
-        PocketDP3Config(depth_key=KEY)
+        depth_policy_config(depth_box=None).validate_features()
     with pytest.raises(ValueError, match="depth_float_unit"):
         depth_policy_config(depth_float_unit="cm")
     cfg = depth_policy_config(depth_camera=None)

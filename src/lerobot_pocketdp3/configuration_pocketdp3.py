@@ -212,11 +212,9 @@ class PocketDP3Config(PreTrainedConfig):
         from .depth import box_from_values
         from .pointcloud import DEPTH_UNITS
 
-        if self.depth_box is None:
-            raise ValueError(f"`depth_key={self.depth_key!r}` needs a workspace crop box in the robot base frame: "
-                             "--policy.depth_box='[x_min, y_min, z_min, x_max, y_max, z_max]' (metres)")
-        self.depth_box = tuple(float(v) for v in self.depth_box)
-        box_from_values(self.depth_box)
+        if self.depth_box is not None:  # None: taken from a converted dataset, else refused by validate_features
+            self.depth_box = tuple(float(v) for v in self.depth_box)
+            box_from_values(self.depth_box)
         if self.depth_float_unit not in DEPTH_UNITS:
             raise ValueError(f"`depth_float_unit` must be one of {sorted(DEPTH_UNITS)}, got "
                              f"{self.depth_float_unit=}")
@@ -231,17 +229,45 @@ class PocketDP3Config(PreTrainedConfig):
 
     def set_dataset_feature_metadata(self, features: dict[str, dict]) -> None:
         """Called by LeRobot's make_policy with the dataset's features: takes the depth camera's calibration."""
-        if self.depth_key is None or self.depth_camera is not None:
+        if self.depth_key is None:
             return
-        from .camera import read_dataset_calibration
+        from .camera import CameraCalibration, read_dataset_calibration
 
-        calib = read_dataset_calibration(features, self.depth_key)
-        if calib is not None:
-            calib.pose()  # a calibration without an extrinsic pose cannot make points in the base frame
-            self.depth_camera = calib.to_dict()
+        if self.depth_key in features:  # depth frames: the step converts them while training
+            if self.depth_camera is None:
+                calib = read_dataset_calibration(features, self.depth_key)
+                if calib is not None:
+                    calib.pose()  # a calibration without an extrinsic pose cannot make points in the base frame
+                    self.depth_camera = calib.to_dict()
+            return
+        # Points baked by `lerobot-pocketdp3-convert`: take the settings they were made with, so that the
+        # saved depth step converts live depth the same way, and keep the depth key as the policy's input.
+        source = ((features.get(OBS_POINTCLOUD) or {}).get("info") or {}).get("pocketdp3_depth_source")
+        if source is None or source.get("depth_key") != self.depth_key:
+            raise ValueError(
+                f"`depth_key={self.depth_key!r}` is not a feature of the dataset, and its point clouds (if any) "
+                f"were not converted from it; the dataset's features are {sorted(features)}"
+            )
+        baked = {"depth_box": tuple(source["box"]), "depth_n_points": source["n_points"],
+                 "depth_pixel_stride": source["pixel_stride"],
+                 "depth_max_points_before_fps": source["max_points_before_fps"]}
+        for name, value in baked.items():
+            if name == "depth_box" and self.depth_box is not None and tuple(self.depth_box) != value:
+                raise ValueError(f"the dataset's points were made with depth_box={list(value)}, not "
+                                 f"{list(self.depth_box)}: drop --policy.depth_box or convert again")
+            setattr(self, name, value)
+        if self.depth_camera is None:
+            self.depth_camera = CameraCalibration.from_dict(source["camera"]).to_dict()
+        h, w, c = source["depth_shape"]
+        inputs = dict(self.input_features or {})
+        inputs[self.depth_key] = PolicyFeature(type=FeatureType.VISUAL, shape=(c, h, w))
+        self.input_features = inputs
 
     def _add_depth_pointcloud_feature(self) -> None:
         """With a depth step, the policy reads the point cloud it makes: (depth_n_points, 3), typed STATE."""
+        if self.depth_box is None:
+            raise ValueError(f"`depth_key={self.depth_key!r}` needs a workspace crop box in the robot base frame: "
+                             "--policy.depth_box='[x_min, y_min, z_min, x_max, y_max, z_max]' (metres)")
         if self.depth_camera is None:
             raise ValueError(
                 f"`depth_key={self.depth_key!r}` needs the depth camera's calibration: pass "

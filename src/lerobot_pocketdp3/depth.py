@@ -16,6 +16,8 @@ Stages per frame (timed, :attr:`DepthToPointCloud.last_timings_ms`):
 
 Inputs (any of): LeRobot's decoded float millimetres (the dataset reader's default), raw integer depth in
 the camera's units (uint16 from a RealSense, times ``depth_scale``), or float metres (``float_unit="m"``);
+LeRobot records integer depth as if it were millimetres, so float depth read back from a dataset is raw
+units x 1e-3 m, and is multiplied by ``depth_scale / 1e-3`` (1 for a D4xx's millimetres; 0.25 for an L515);
 shaped (H, W), (H, W, 1) or (1, H, W), with any leading batch / time axes: (..., H, W), (..., H, W, 1),
 (..., 1, H, W). The output is (..., n_points, 3) float32 in the robot base frame.
 """
@@ -143,7 +145,10 @@ class DepthToPointCloud:
     def metres(self, frame: NDArray) -> NDArray[np.float32]:
         """(H, W) depth in its source unit -> strided (H', W') float32 metres, checked for validity and unit."""
         kept = stride_depth(np.asarray(frame), self.pixel_stride)
-        d = depth_in_metres(kept, float_unit=self.float_unit, depth_scale=self.calibration.depth_scale)
+        scale = self.calibration.depth_scale
+        d = depth_in_metres(kept, float_unit=self.float_unit, depth_scale=scale)
+        if scale != 1e-3 and not np.issubdtype(kept.dtype, np.integer):
+            d = d * np.float32(scale / 1e-3)  # LeRobot took the raw units for millimetres
         valid = d[np.isfinite(d) & (d > 0)]
         if valid.size == 0:
             raise ValueError(

@@ -175,13 +175,14 @@ def make_pocketdp3_pre_post_processors(
 
     The point cloud is a STATE feature whose stats are per xyz axis, shape (C,), so MIN_MAX maps each
     axis to [-1, 1] (DP3's normalisation), broadcast over steps and points. With `config.depth_key` the
-    depth step makes the cloud, and its stats are the crop box's bounds (a dataset of depth frames has none).
+    depth step makes the cloud, and its stats are the crop box's bounds, whether the points are made on the fly
+    (a dataset of depth frames has no point stats) or were baked by the converter.
     """
     depth_steps = []
     if config.depth_key is not None:
         depth_step = DepthToPointCloudStep.from_config(config)
         depth_steps.append(depth_step)
-        if dataset_stats is not None and OBS_POINTCLOUD not in dataset_stats:
+        if dataset_stats is not None:  # on the fly or baked, the same normalisation: the box
             dataset_stats = {**dataset_stats, OBS_POINTCLOUD: pointcloud_stats_from_box(depth_step.box)}
     s = make_default_policy_processor_steps(config, dataset_stats)
     return make_policy_processor_pipelines(

@@ -6,7 +6,10 @@ Observation dict (one env; a vector env adds a leading batch axis):
   camera through :mod:`lerobot_pocketdp3.pointcloud` (crop box and camera from the task table);
 * ``agent_pos``: (9,) float32, DP3's state: the ``endEffector``, ``rightEndEffector`` and
   ``leftEndEffector`` site positions;
-* ``pixels``: (H, W, 3) uint8 RGB from the same camera (128 x 128), present when ``use_pixels``.
+* ``pixels``: (H, W, 3) uint8 RGB from the same camera (128 x 128), present when ``use_pixels``;
+* ``depth``: (depth_height, depth_width, 1) float32 millimetres from the same camera, rendered at a real depth
+  camera's resolution (480 x 640), *instead of* ``pointcloud`` when ``use_depth``: the policy's depth step
+  makes the cloud, as on a robot (:mod:`lerobot_pocketdp3.depth`). The config renames it to ``depth_key``.
 
 Actions are (4,) in [-1, 1]. Episodes are truncated after ``episode_length`` (200) steps and, by
 default, terminated at the first successful step; ``info["is_success"]`` is that step's success.
@@ -62,6 +65,7 @@ __all__ = [
     "MetaWorldPointCloudEnvConfig",
     "MetaWorldPointCloudEnvFactory",
     "RenderingUnavailableError",
+    "require_metaworld",
 ]
 
 logger = logging.getLogger(__name__)
@@ -79,6 +83,28 @@ class RenderingUnavailableError(RuntimeError):
     """MuJoCo cannot render offscreen on this machine."""
 
 
+SIM_EXTRA_HINT = "pip install 'lerobot_policy_pocketdp3[metaworld]'"
+
+
+def require_metaworld() -> None:
+    """Raise ImportError naming the extra to install when MetaWorld or MuJoCo is missing.
+
+    The plugin itself needs neither (a real robot has no simulator); only the MetaWorld env does.
+    """
+    import importlib.util
+
+    for module in ("mujoco", "metaworld"):
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except (ImportError, ValueError):  # a module set to None in sys.modules, or a broken install
+            found = False
+        if not found:
+            raise ImportError(
+                f"the MetaWorld env needs {module!r}, which is not installed: {SIM_EXTRA_HINT} "
+                "(MetaWorld 3.0.0 with mujoco 3.3.0; the policy and the real-robot path work without it)"
+            )
+
+
 def _rendering_error(err: BaseException) -> RenderingUnavailableError:
     gl = os.environ.get("MUJOCO_GL", "")
     return RenderingUnavailableError(
@@ -92,18 +118,17 @@ def _rendering_error(err: BaseException) -> RenderingUnavailableError:
 class _Simulation:
     """The MetaWorld env, its renderer and the point-cloud stages; built once per env, lazily."""
 
-    def __init__(self, row: MetaWorldTask, n_points: int, image_size: int, use_pixels: bool, fast_render: bool) -> None:
+    def __init__(self, row: MetaWorldTask, n_points: int, image_size: int, use_pixels: bool, fast_render: bool,
+                 depth_size: tuple[int, int] | None = None) -> None:
+        require_metaworld()
         try:
             import mujoco
+        except ImportError:
+            raise
         except Exception as err:  # an EGL/OSMesa problem surfaces at import time
             raise _rendering_error(err) from err
-        try:
-            import metaworld.policies
-            from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
-        except ImportError as err:
-            raise ImportError(
-                f"MetaWorld is not installed ({err}); install lerobot[metaworld]==0.6.1 with mujoco==3.3.0"
-            ) from err
+        import metaworld.policies
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
         self._mujoco = mujoco
         self.row = row
@@ -142,6 +167,20 @@ class _Simulation:
         except Exception as err:
             raise _rendering_error(err) from err
         self.site_ids = [model.site(name).id for name in STATE_SITES]
+        self.depth_renderer = None
+        if depth_size is not None:  # a second renderer at a real depth camera's resolution
+            height, width = depth_size
+            self.depth_intrinsics = CameraIntrinsics.from_fovy(fovy, width=width, height=height)
+            try:
+                self.depth_renderer = mujoco.Renderer(model, height=height, width=width)
+            except Exception as err:
+                raise _rendering_error(err) from err
+            self.depth_renderer.enable_depth_rendering()
+
+    def render_depth(self) -> np.ndarray:
+        """Metric depth (depth_height, depth_width) float32 metres from the depth-sized renderer."""
+        self.depth_renderer.update_scene(self.env.data, camera=self.cam_id)
+        return self.depth_renderer.render().copy()
 
     def camera_pose(self) -> CameraPose:
         data = self.env.data
@@ -179,6 +218,8 @@ class _Simulation:
 
     def close(self) -> None:
         self.renderer.close()
+        if self.depth_renderer is not None:
+            self.depth_renderer.close()
         self.env.close()
 
 
@@ -199,6 +240,9 @@ class MetaWorldPointCloudEnv(gym.Env):
         fast_render: bool = True,
         render_mode: str | None = "rgb_array",
         scene_stream: SceneStream = EVAL_STREAM,
+        use_depth: bool = False,
+        depth_height: int = 480,
+        depth_width: int = 640,
     ) -> None:
         super().__init__()
         self.row = get_task(task)
@@ -221,11 +265,18 @@ class MetaWorldPointCloudEnv(gym.Env):
         self.fast_render = fast_render
         self.render_mode = render_mode
         self.scene_stream = scene_stream
+        self.use_depth = use_depth
+        self.depth_size = (depth_height, depth_width) if use_depth else None
+        if use_depth and (depth_height <= 0 or depth_width <= 0):
+            raise ValueError(f"depth image size must be positive, got {depth_height} x {depth_width}")
 
         obs = {
             "pointcloud": spaces.Box(-np.inf, np.inf, shape=(n_points, 3), dtype=np.float32),
             "agent_pos": spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float32),
         }
+        if use_depth:
+            del obs["pointcloud"]
+            obs["depth"] = spaces.Box(0.0, np.inf, shape=(depth_height, depth_width, 1), dtype=np.float32)
         if use_pixels:
             obs["pixels"] = spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
         self.observation_space = spaces.Dict(obs)
@@ -246,13 +297,17 @@ class MetaWorldPointCloudEnv(gym.Env):
 
     def _ensure_sim(self) -> _Simulation:
         if self._sim is None:
-            self._sim = _Simulation(self.row, self.n_points, self.image_size, self.use_pixels, self.fast_render)
+            self._sim = _Simulation(self.row, self.n_points, self.image_size, self.use_pixels, self.fast_render,
+                                    self.depth_size)
         return self._sim
 
     def _observe(self) -> dict[str, np.ndarray]:
         sim = self._ensure_sim()
-        rgb, depth = sim.render(rgb=self.use_pixels)
-        obs = {"pointcloud": sim.pointcloud(depth), "agent_pos": sim.agent_pos()}
+        rgb, depth = sim.render(rgb=self.use_pixels, depth=not self.use_depth)
+        if self.use_depth:  # millimetres, (H, W, 1): what LeRobot's reader gives for a recorded depth camera
+            obs = {"depth": (sim.render_depth() * np.float32(1000.0))[..., None], "agent_pos": sim.agent_pos()}
+        else:
+            obs = {"pointcloud": sim.pointcloud(depth), "agent_pos": sim.agent_pos()}
         if rgb is not None:
             obs["pixels"] = rgb
         self._last_rgb = rgb
@@ -354,6 +409,10 @@ class MetaWorldPointCloudEnvConfig(EnvConfig):
     use_pixels: bool = True
     terminate_on_success: bool = True
     fast_render: bool = True
+    use_depth: bool = False
+    depth_height: int = 480
+    depth_width: int = 640
+    depth_key: str = "observation.images.corner2_depth"
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
     )
@@ -377,6 +436,12 @@ class MetaWorldPointCloudEnvConfig(EnvConfig):
             )
         else:
             self.features.pop("pixels", None)
+        if self.use_depth:  # the policy's depth step makes the point cloud
+            del self.features["pointcloud"]
+            self.features["depth"] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=(self.depth_height, self.depth_width, 1)
+            )
+            self.features_map["depth"] = self.depth_key
 
     @property
     def tasks(self) -> list[str]:
@@ -394,12 +459,16 @@ class MetaWorldPointCloudEnvConfig(EnvConfig):
             "use_pixels": self.use_pixels,
             "terminate_on_success": self.terminate_on_success,
             "fast_render": self.fast_render,
+            "use_depth": self.use_depth,
+            "depth_height": self.depth_height,
+            "depth_width": self.depth_width,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """{task name: {0: VectorEnv of n_envs copies}}; async envs start their workers by forkserver."""
         if n_envs < 1:
             raise ValueError(f"n_envs must be at least 1, got {n_envs}")
+        require_metaworld()
         factory_kwargs = tuple(sorted(self.gym_kwargs.items()))
         out: dict[str, dict[int, gym.vector.VectorEnv]] = {}
         for task in self.tasks:
@@ -414,7 +483,10 @@ class MetaWorldPointCloudEnvConfig(EnvConfig):
         return out
 
     def get_env_processors(self):
-        """Identity: the observations already have the shapes and dtypes the policy expects."""
-        from lerobot.processor import PolicyProcessorPipeline
+        """Identity (with ``use_depth``: ``observation.depth`` renamed to ``depth_key``, the policy's depth input)."""
+        from lerobot.processor import PolicyProcessorPipeline, RenameObservationsProcessorStep
 
-        return PolicyProcessorPipeline(steps=[]), PolicyProcessorPipeline(steps=[])
+        steps = []
+        if self.use_depth:
+            steps.append(RenameObservationsProcessorStep(rename_map={"observation.depth": self.depth_key}))
+        return PolicyProcessorPipeline(steps=steps), PolicyProcessorPipeline(steps=[])

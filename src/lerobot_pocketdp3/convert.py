@@ -1,0 +1,212 @@
+"""Bake point clouds into a copy of a depth-camera dataset: ``lerobot-pocketdp3-convert``.
+
+``lerobot-pocketdp3-convert --root DIR --repo-id ID --out OUT_DIR --out-repo-id OUT_ID \\
+    --depth-key observation.images.top_depth --box X0 Y0 Z0 X1 Y1 Z1``
+
+Writes a new LeRobotDataset in which the depth feature is replaced by ``observation.pointcloud`` (N, 3)
+float32, made by the same :class:`lerobot_pocketdp3.depth.DepthToPointCloud` the policy's depth step runs
+(so training on the copy sees exactly the points the step would make on the fly), and keeps every other
+feature, episode and task (``--keep-depth`` keeps the depth video as well). The camera file comes from the
+dataset (the calibrated camera or ``python -m lerobot_pocketdp3.calibrate`` put it there) or ``--camera-file``.
+
+The point-cloud feature records where its points came from (``info.pocketdp3_depth_source``: depth key and
+shape, camera file, box, N, stride), so ``lerobot-train --policy.depth_key=<key>`` on the copy trains a policy
+whose saved preprocessor converts live depth on the robot with the same settings.
+
+Training on the copy is much faster than converting on the fly: LeRobot's reader decodes every depth frame of
+every training window from video (see the README's "Real robot" section for the measured ratio). The output
+is written to a hidden sibling directory and renamed into place when complete (atomic; Ctrl-C leaves nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lerobot_pocketdp3.camera import CameraCalibration, read_dataset_calibration
+from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
+from lerobot_pocketdp3.depth import DepthToPointCloud, box_from_values
+
+__all__ = ["DEPTH_SOURCE_INFO_KEY", "ConvertResult", "convert", "main"]
+
+logger = logging.getLogger(__name__)
+
+DEPTH_SOURCE_INFO_KEY = "pocketdp3_depth_source"
+_DEFAULT_KEYS = ("index", "timestamp", "frame_index", "episode_index", "task_index")
+
+
+class ConvertResult(dict):
+    """What :func:`convert` wrote: ``root``, ``frames``, ``episodes``, ``seconds``."""
+
+
+def _frame_value(value: Any, ft: dict) -> Any:
+    """A value read back by LeRobot's reader -> what its writer's ``add_frame`` accepts for feature ``ft``."""
+    if hasattr(value, "numpy"):
+        value = value.numpy()
+    if ft["dtype"] in ("image", "video"):
+        return np.asarray(value)
+    if ft["dtype"] == "string":
+        return value
+    return np.asarray(value, dtype=ft["dtype"]).reshape(ft["shape"])
+
+
+def convert(
+    root: str | Path,
+    repo_id: str,
+    out: str | Path,
+    out_repo_id: str,
+    *,
+    depth_key: str,
+    box: Sequence[float],
+    camera_file: str | Path | None = None,
+    n_points: int = 512,
+    pixel_stride: int = 4,
+    max_points_before_fps: int = 2048,
+    keep_depth: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> ConvertResult:
+    """Write ``out``: the dataset at ``root`` with ``depth_key`` turned into ``observation.pointcloud``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    out = Path(out).expanduser().resolve()
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} already exists; choose another --out or pass --overwrite")
+    # Metres from the reader: kept depth features are then re-encoded with their true unit.
+    src = LeRobotDataset(repo_id, root=root, depth_output_unit="m")
+    features = src.meta.features
+    if depth_key not in features:
+        depth = [k for k in src.meta.depth_keys]
+        raise KeyError(f"{root} has no feature {depth_key!r}; its depth features are {depth}")
+    if OBS_POINTCLOUD in features:
+        raise ValueError(f"{root} already has {OBS_POINTCLOUD!r}; convert the dataset that holds only depth")
+    if camera_file is not None:
+        calib = CameraCalibration.load(camera_file)
+    else:
+        calib = read_dataset_calibration(features, depth_key)
+        if calib is None:
+            raise ValueError(
+                f"{root} stores no camera file with {depth_key!r}: pass --camera-file, or write it into the "
+                "dataset with `python -m lerobot_pocketdp3.calibrate`"
+            )
+    step = DepthToPointCloud(calibration=calib, box=box_from_values(box), n_points=n_points,
+                             pixel_stride=pixel_stride, max_points_before_fps=max_points_before_fps,
+                             float_unit="m", name=depth_key)
+    source = {
+        "depth_key": depth_key,
+        "depth_shape": list(features[depth_key]["shape"]),
+        "camera": calib.to_dict(),
+        "box": [float(v) for v in box],
+        "n_points": n_points,
+        "pixel_stride": pixel_stride,
+        "max_points_before_fps": max_points_before_fps,
+        "source_repo_id": repo_id,
+    }
+    new_features = {k: dict(ft) for k, ft in features.items() if k not in _DEFAULT_KEYS}
+    if not keep_depth:
+        del new_features[depth_key]
+    new_features[OBS_POINTCLOUD] = {"dtype": "float32", "shape": (n_points, 3), "names": ["points", "xyz"],
+                                    "info": {DEPTH_SOURCE_INFO_KEY: source}}
+    copied = [k for k in new_features if k != OBS_POINTCLOUD]
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    staging = work / out.name
+    dst = None
+    start = time.perf_counter()
+    try:
+        dst = LeRobotDataset.create(repo_id=out_repo_id, fps=src.fps, features=new_features, root=staging,
+                                    robot_type=src.meta.robot_type, use_videos=len(src.meta.video_keys) > 0)
+        episode_index = None
+        with tqdm(total=len(src), desc=f"{depth_key} -> {OBS_POINTCLOUD}", unit="frame", disable=not progress) as bar:
+            for i in range(len(src)):
+                item = src[i]
+                ep = int(item["episode_index"])
+                if episode_index is not None and ep != episode_index:
+                    dst.save_episode()
+                episode_index = ep
+                frame = {k: _frame_value(item[k], new_features[k]) for k in copied}
+                frame[OBS_POINTCLOUD] = step(item[depth_key].numpy())
+                frame["task"] = item["task"]
+                dst.add_frame(frame)
+                bar.update(1)
+        if episode_index is not None:
+            dst.save_episode()
+        dst.finalize()
+        # LeRobot keeps a feature's "info" only for videos: record the points' provenance in info.json.
+        info_path = staging / "meta" / "info.json"
+        info = json.loads(info_path.read_text())
+        info["features"][OBS_POINTCLOUD].setdefault("info", {})[DEPTH_SOURCE_INFO_KEY] = source
+        info_path.write_text(json.dumps(info, indent=4) + "\n")
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{time.time_ns()}")
+            out.rename(old)
+            staging.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            staging.rename(out)
+        return ConvertResult(root=out, frames=len(src), episodes=src.meta.total_episodes,
+                             seconds=time.perf_counter() - start)
+    finally:
+        if dst is not None:
+            with contextlib.suppress(Exception):
+                dst.finalize()
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lerobot-pocketdp3-convert", description=__doc__.split("\n")[0])
+    p.add_argument("--root", type=Path, required=True, help="the depth dataset's directory")
+    p.add_argument("--repo-id", required=True, help="its repo id")
+    p.add_argument("--out", type=Path, required=True, help="directory of the new dataset")
+    p.add_argument("--out-repo-id", required=True, help="repo id of the new dataset")
+    p.add_argument("--depth-key", required=True, help="e.g. observation.images.top_depth")
+    p.add_argument("--box", type=float, nargs=6, required=True, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                   help="workspace crop box in the robot base frame, metres")
+    p.add_argument("--camera-file", type=Path, help="camera file (default: the one stored in the dataset)")
+    p.add_argument("--n-points", type=int, default=512)
+    p.add_argument("--pixel-stride", type=int, default=4)
+    p.add_argument("--max-points-before-fps", type=int, default=2048)
+    p.add_argument("--keep-depth", action="store_true", help="keep the depth feature next to the points")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point ``lerobot-pocketdp3-convert``."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    import datasets
+
+    datasets.disable_progress_bars()
+    try:
+        result = convert(args.root, args.repo_id, args.out, args.out_repo_id, depth_key=args.depth_key,
+                         box=args.box, camera_file=args.camera_file, n_points=args.n_points,
+                         pixel_stride=args.pixel_stride, max_points_before_fps=args.max_points_before_fps,
+                         keep_depth=args.keep_depth, overwrite=args.overwrite, progress=not args.no_progress)
+    except (ValueError, KeyError, FileExistsError, FileNotFoundError) as err:
+        print(f"lerobot-pocketdp3-convert: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("lerobot-pocketdp3-convert: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    print(f"{result['frames']} frames of {result['episodes']} episodes in {result['seconds']:.1f} s "
+          f"-> {result['root']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
