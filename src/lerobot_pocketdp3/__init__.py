@@ -1,7 +1,11 @@
 """PocketDP3 for LeRobot: a pocket-scale 3D diffusion policy (point clouds, Diffusion Mixer, 2-step DDIM).
 
-Importing this package registers the `pocketdp3` policy config and the `metaworld_pointcloud` env config.
+Importing this package registers the `pocketdp3` policy config, its processor steps (batching of point clouds,
+depth -> point cloud), the `intelrealsense_calibrated` camera and the `metaworld_pointcloud` env config. None of
+them needs a simulator: MetaWorld and MuJoCo are the `metaworld` extra, imported only when a sim env starts.
 """
+
+import logging
 
 from .configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
 from .processor_pocketdp3 import DepthToPointCloudStep, PointCloudBatchStep  # registers the steps for loading
@@ -13,3 +17,8 @@ from . import fast_loading
 fast_loading.install()  # numeric dataset windows from numpy instead of python lists; POCKETDP3_FAST_LOADER=0 skips
 
 from .envs import metaworld as _metaworld_env  # noqa: E402,F401  registers the `metaworld_pointcloud` env
+
+try:  # the calibrated RealSense camera: needs LeRobot's camera module (OpenCV), not pyrealsense2 until connect
+    from . import cameras as _cameras  # noqa: E402,F401
+except ImportError as _err:  # pragma: no cover - a LeRobot install without its camera module
+    logging.getLogger(__name__).warning("camera type intelrealsense_calibrated not registered: %s", _err)
