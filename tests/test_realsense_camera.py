@@ -58,8 +58,8 @@ def test_selectable_in_robot_cameras():
         RealSenseCalibratedCameraConfig(serial_number_or_name="1", use_depth=False)
 
 
-def record_dataset(root, n_frames: int, depth_source):
-    """A LeRobotDataset with lerobot-record's features for a robot with one depth camera (one episode)."""
+def record_dataset(root, n_frames: int, depth_source, tasks=("look",)):
+    """A LeRobotDataset with lerobot-record's features for a robot with one depth camera (an episode a task)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
 
@@ -67,11 +67,12 @@ def record_dataset(root, n_frames: int, depth_source):
     features = {**hw_to_dataset_features({"shoulder.pos": float, "elbow.pos": float}, "action"),
                 **hw_to_dataset_features(obs_hw, "observation")}
     ds = LeRobotDataset.create(repo_id="local/rs", fps=30, features=features, root=root, use_videos=True)
-    for t in range(n_frames):
-        values = {"shoulder.pos": 0.1 * t, "elbow.pos": -0.1 * t, "top_depth": depth_source()}
-        ds.add_frame({**build_dataset_frame(features, values, "observation"),
-                      **build_dataset_frame(features, values, "action"), "task": "look"})
-    ds.save_episode()
+    for e, task in enumerate(tasks):
+        for t in range(n_frames - e):
+            values = {"shoulder.pos": 0.1 * t, "elbow.pos": -0.1 * t + e, "top_depth": depth_source()}
+            ds.add_frame({**build_dataset_frame(features, values, "observation"),
+                          **build_dataset_frame(features, values, "action"), "task": task})
+        ds.save_episode()
     ds.finalize()
     return ds
 

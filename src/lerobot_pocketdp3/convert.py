@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_pocketdp3.camera import CameraCalibration, read_dataset_calibration
+from lerobot_pocketdp3.camera import CALIBRATION_INFO_KEY, CameraCalibration, read_dataset_calibration
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
 from lerobot_pocketdp3.depth import DepthToPointCloud, box_from_values
 
@@ -55,7 +55,9 @@ def _frame_value(value: Any, ft: dict) -> Any:
     if hasattr(value, "numpy"):
         value = value.numpy()
     if ft["dtype"] in ("image", "video"):
-        return np.asarray(value)
+        arr = np.asarray(value)
+        h, w, c = ft["shape"]
+        return arr.transpose(1, 2, 0) if arr.shape == (c, h, w) else arr  # the reader gives (C, H, W)
     if ft["dtype"] == "string":
         return value
     return np.asarray(value, dtype=ft["dtype"]).reshape(ft["shape"])
@@ -84,8 +86,8 @@ def convert(
     out = Path(out).expanduser().resolve()
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} already exists; choose another --out or pass --overwrite")
-    # Metres from the reader: kept depth features are then re-encoded with their true unit.
-    src = LeRobotDataset(repo_id, root=root, depth_output_unit="m")
+    # Millimetres from the reader, as lerobot-train reads them: the same floats, hence the same points.
+    src = LeRobotDataset(repo_id, root=root)
     features = src.meta.features
     if depth_key not in features:
         depth = [k for k in src.meta.depth_keys]
@@ -103,7 +105,7 @@ def convert(
             )
     step = DepthToPointCloud(calibration=calib, box=box_from_values(box), n_points=n_points,
                              pixel_stride=pixel_stride, max_points_before_fps=max_points_before_fps,
-                             float_unit="m", name=depth_key)
+                             float_unit="mm", name=depth_key)
     source = {
         "depth_key": depth_key,
         "depth_shape": list(features[depth_key]["shape"]),
@@ -120,6 +122,10 @@ def convert(
     new_features[OBS_POINTCLOUD] = {"dtype": "float32", "shape": (n_points, 3), "names": ["points", "xyz"],
                                     "info": {DEPTH_SOURCE_INFO_KEY: source}}
     copied = [k for k in new_features if k != OBS_POINTCLOUD]
+    kept_depth = set(src.meta.depth_keys) & set(copied)
+    for k in kept_depth:  # re-encoded from float metres: the writer records the unit and codec afresh
+        info = new_features[k].get("info") or {}
+        new_features[k]["info"] = {n: info[n] for n in ("is_depth_map", CALIBRATION_INFO_KEY) if n in info}
 
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
@@ -138,6 +144,8 @@ def convert(
                     dst.save_episode()
                 episode_index = ep
                 frame = {k: _frame_value(item[k], new_features[k]) for k in copied}
+                for k in kept_depth:  # float millimetres -> float metres, which LeRobot's writer records as "m"
+                    frame[k] = frame[k] / np.float32(1000.0)
                 frame[OBS_POINTCLOUD] = step(item[depth_key].numpy())
                 frame["task"] = item["task"]
                 dst.add_frame(frame)
