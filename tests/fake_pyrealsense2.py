@@ -9,6 +9,7 @@ from __future__ import annotations
 import types
 
 import numpy as np
+
 from depth_scene import depth_raw
 
 SERIAL = "123456789012"

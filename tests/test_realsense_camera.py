@@ -14,8 +14,8 @@ import sys
 import draccus
 import numpy as np
 import pytest
-from depth_scene import BLOCK_TOP, BOX, CAM_POS, ROT_OPENCV, H, W, calibration
 
+from depth_scene import BLOCK_TOP, BOX, CAM_POS, ROT_OPENCV, H, W, calibration
 from lerobot_pocketdp3.calibrate import main as calibrate_main
 from lerobot_pocketdp3.camera import CameraCalibration, read_dataset_calibration
 from lerobot_pocketdp3.cameras import RealSenseCalibratedCamera, RealSenseCalibratedCameraConfig
@@ -27,8 +27,9 @@ KEY = "observation.images.top_depth"
 
 @pytest.fixture
 def fake_rs(monkeypatch):
-    import fake_pyrealsense2
     from lerobot.cameras.realsense import camera_realsense
+
+    import fake_pyrealsense2
 
     mod = fake_pyrealsense2.as_module()
     fake_pyrealsense2.DEVICE.depth_scale = 1e-3

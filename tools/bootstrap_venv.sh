@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Creates a Python 3.12 virtual environment with this package installed (editable, with test extras).
+# Creates a Python 3.12 virtual environment with this package installed (editable, with the test and sim extras).
 # Usage: tools/bootstrap_venv.sh [VENV_DIR]   (default .venv). Safe to rerun: does nothing when up to date.
 set -euo pipefail
 venv="${1:-.venv}"
@@ -27,5 +27,5 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 echo "Installing lerobot_policy_pocketdp3 and its dependencies into $venv (first time: a few minutes, several GB)"
 "$venv/bin/python" -m pip install -q --upgrade pip
-"$venv/bin/python" -m pip install -q -e "$here[test]"
+"$venv/bin/python" -m pip install -q -e "$here[test,sim]"  # the demo and the tests use every simulator suite
 touch "$stamp"

@@ -1,0 +1,120 @@
+"""Proof without hardware, small: MetaWorld depth recorded as lerobot-record does, trained through the depth
+step by the stock lerobot-train, evaluated by lerobot-eval on the env's raw depth. Real MuJoCo rendering,
+real LeRobot writer, video encoder and reader, real subprocesses (tiny step counts; the measured run is in
+the README)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lerobot_pocketdp3.camera import read_dataset_calibration
+from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
+from lerobot_pocketdp3.depth import DepthToPointCloud
+from lerobot_pocketdp3.envs.metaworld import MetaWorldPointCloudEnv, MetaWorldPointCloudEnvConfig
+from lerobot_pocketdp3.envs.metaworld_tasks import get_task
+from lerobot_pocketdp3.pointcloud import crop_to_box, depth_to_world_points
+from lerobot_pocketdp3.record_metaworld_depth import DEPTH_KEY, metaworld_depth_camera, record
+
+pytestmark = pytest.mark.slow
+
+BIN = Path(sys.executable).parent
+TASK = "coffee-button-v3"  # its expert succeeds within 50 steps
+DH, DW = 120, 160  # a small depth resolution keeps the test quick; the README's run uses 480 x 640
+
+
+def _run(cmd: list[str]) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert result.returncode == 0, f"{cmd[0]} failed:\n{result.stderr[-4000:]}"
+    return result
+
+
+def test_env_raw_depth_through_the_step_matches_the_env_points():
+    h, w = 2 * DH, 2 * DW
+    depth_env = MetaWorldPointCloudEnv(TASK, use_depth=True, depth_height=h, depth_width=w, use_pixels=False)
+    native = MetaWorldPointCloudEnv(TASK, use_pixels=False)
+    try:
+        obs, _ = depth_env.reset(seed=3)
+        ref, _ = native.reset(seed=3)
+        assert set(obs) == {"depth", "agent_pos"} and obs["depth"].shape == (h, w, 1)
+        assert obs["depth"].dtype == np.float32 and 300 < np.median(obs["depth"]) < 3000  # millimetres
+        step = DepthToPointCloud(calibration=metaworld_depth_camera(depth_env), box=get_task(TASK).box,
+                                 pixel_stride=1)
+        pts = step(obs["depth"])
+        assert pts.shape == (512, 3)
+        # The same scene through the depth step and through the env's own pipeline (128 x 128, square): every
+        # point the env samples lies on the surface the step back-projects (its view holds the square one).
+        dense = crop_to_box(depth_to_world_points(obs["depth"][..., 0] / 1000.0, step.intrinsics, step.pose),
+                            step.box)
+        nearest = np.linalg.norm(ref["pointcloud"][:, None] - dense[None], axis=-1).min(axis=1)
+        assert np.median(nearest) < 0.003 and np.percentile(nearest, 95) < 0.006  # pixel spacing about 4 mm
+        assert pts[:, 2].min() >= step.box.low[2] and np.all(pts <= np.asarray(step.box.high))
+        np.testing.assert_array_equal(obs["agent_pos"], ref["agent_pos"])
+    finally:
+        depth_env.close()
+        native.close()
+    cfg = MetaWorldPointCloudEnvConfig(task=TASK, use_depth=True, depth_height=DH, depth_width=DW)
+    assert "pointcloud" not in cfg.features and cfg.features["depth"].shape == (DH, DW, 1)
+    pre, _ = cfg.get_env_processors()
+    import torch
+
+    out = pre({"observation.depth": torch.zeros(1, DH, DW, 1), "observation.state": torch.zeros(1, 9)})
+    assert DEPTH_KEY in out and "observation.depth" not in out
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mw") / "depth"
+    info = record(TASK, root, "local/mw-depth", episodes=1, max_steps=50, height=DH, width=DW, check_frames=1,
+                  progress=False)
+    return root, info
+
+
+def test_recording_is_lerobot_records_depth_format(recorded):
+    root, info = recorded
+    meta = json.loads((root / "meta" / "info.json").read_text())
+    ft = meta["features"][DEPTH_KEY]
+    assert ft["dtype"] == "video" and ft["shape"] == [DH, DW, 1]
+    assert ft["info"]["is_depth_map"] is True and ft["info"]["depth_unit"] == "mm"
+    assert ft["info"]["video.pix_fmt"] == "gray12le"  # LeRobot's depth codec
+    assert OBS_POINTCLOUD not in meta["features"]
+    calib = read_dataset_calibration(root, DEPTH_KEY)
+    assert (calib.intrinsics.height, calib.intrinsics.width) == (DH, DW) and calib.has_pose
+    fid = info["depth_fidelity"]
+    assert fid["pixels_in_box"] > 1000
+    assert fid["point_error_mm"]["p99"] < 3.0  # the codec's quantisation, about 1.5 mm at 0.9 m
+    assert not any(p.name.startswith(".") for p in root.parent.iterdir())  # no partial directory left
+
+
+def test_lerobot_train_on_the_fly_then_lerobot_eval_on_raw_depth(recorded, tmp_path):
+    root, _ = recorded
+    box = get_task(TASK).box
+    run = tmp_path / "run"
+    _run([
+        str(BIN / "lerobot-train"), "--policy.type=pocketdp3", "--policy.push_to_hub=false", "--policy.device=cpu",
+        "--dataset.repo_id=local/mw-depth", f"--dataset.root={root}",
+        f"--policy.depth_key={DEPTH_KEY}", f"--policy.depth_box=[{','.join(map(str, (*box.low, *box.high)))}]",
+        "--policy.depth_pixel_stride=1",
+        "--steps=2", "--batch_size=4", "--save_freq=2", "--log_freq=1", "--num_workers=0",
+        "--wandb.enable=false", f"--output_dir={run}",
+    ])
+    ckpt = run / "checkpoints" / "last" / "pretrained_model"
+    pre = json.loads((ckpt / "policy_preprocessor.json").read_text())
+    names = [s.get("registry_name") for s in pre["steps"]]
+    assert "pocketdp3_depth_to_pointcloud" in names  # the checkpoint carries the depth step and its camera
+    out = tmp_path / "eval"
+    _run([
+        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu",
+        "--env.type=metaworld_pointcloud", f"--env.task={TASK}", "--env.use_depth=true",
+        f"--env.depth_height={DH}", f"--env.depth_width={DW}", "--env.episode_length=10", "--env.use_pixels=false",
+        "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false", f"--output_dir={out}",
+    ])
+    result = json.loads((out / "eval_info.json").read_text())
+    assert result["overall"]["n_episodes"] == 1
