@@ -1,0 +1,183 @@
+"""A real camera's depth frame to an action chunk: 640 x 480 depth -> 512 points -> PocketDP3-tiny, 2 DDIM steps.
+
+Stage by stage, batch 1, medians over calls cycling through the frames of a MetaWorld expert episode rendered
+at 480 x 640 (uint16 millimetres, as a RealSense delivers them), through the policy's own preprocessor (the
+``pocketdp3_depth_to_pointcloud`` step, batching, normalisation), ``predict_action_chunk`` and the
+postprocessor. Against, in the same run, the straightforward numpy path: every pixel back-projected at full
+resolution, cropped, and farthest point sampling over every cropped point (with ``fpsample``, as the package's
+own function does; and once with a textbook numpy FPS loop, fewer calls). The network is the same in all.
+
+``python -m benchmarks.depth_latency`` (needs the ``metaworld`` extra for the scene; ``--quick`` for a smoke test)
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from benchmarks._common import base_parser, fmt, machine_info, md_table, setup, summarize, write_results
+
+TASK = "button-press-topdown-v3"
+KEY = "observation.images.corner2_depth"
+STAGES = ("units", "backproject", "crop", "thin", "fps")
+
+
+def render_frames(n_frames: int, height: int, width: int):
+    """(frames (F, H, W, 1) uint16 mm, states (F, 9), calibration, box) along an expert episode (demo scene 0)."""
+    from lerobot_pocketdp3.envs.metaworld import MetaWorldPointCloudEnv
+    from lerobot_pocketdp3.envs.scenes import DEMO_STREAM
+    from lerobot_pocketdp3.record_metaworld_depth import _depth_mm_uint16, metaworld_depth_camera
+
+    env = MetaWorldPointCloudEnv(TASK, use_depth=True, depth_height=height, depth_width=width, use_pixels=False,
+                                 terminate_on_success=False, scene_stream=DEMO_STREAM)
+    try:
+        obs, _ = env.reset(seed=0)
+        expert = env.make_expert()
+        frames, states = [], []
+        for t in range(n_frames * 4):
+            if t % 4 == 0:
+                frames.append(_depth_mm_uint16(obs["depth"]))
+                states.append(obs["agent_pos"])
+            obs, *_ = env.step(np.clip(expert.get_action(env.expert_observation), -1, 1))
+        return np.stack(frames), np.stack(states), metaworld_depth_camera(env), env.row.box
+    finally:
+        env.close()
+
+
+def numpy_fps(points: np.ndarray, n: int) -> np.ndarray:
+    """Textbook farthest point sampling in numpy: n passes over all points."""
+    idx = np.zeros(n, dtype=np.int64)
+    dist = np.full(len(points), np.inf, dtype=np.float32)
+    for i in range(1, n):
+        dist = np.minimum(dist, np.sum((points - points[idx[i - 1]]) ** 2, axis=1))
+        idx[i] = int(np.argmax(dist))
+    return points[idx]
+
+
+class Chain:
+    """depth (H, W, 1) uint16 + state -> action chunk, through a point-cloud function and the tiny policy."""
+
+    def __init__(self, policy, pre, post, to_points=None):
+        self.policy, self.pre, self.post, self.to_points = policy, pre, post, to_points
+        self.prev = None
+
+    @torch.no_grad()
+    def __call__(self, depth: np.ndarray, state: np.ndarray) -> dict[str, float]:
+        from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
+
+        stages: dict[str, float] = {}
+        t0 = time.perf_counter()
+        obs = {"observation.state": torch.from_numpy(state)}
+        if self.to_points is None:  # the policy's preprocessor converts the depth itself
+            obs[KEY] = depth
+            out = self.pre(obs)
+            step = next(s for s in self.pre.steps if hasattr(s, "last_timings_ms"))
+            stages.update({k: v / 1e3 for k, v in step.last_timings_ms.items()})
+        else:
+            self.to_points(depth, stages)
+            obs[OBS_POINTCLOUD] = torch.from_numpy(stages.pop("_points"))
+            out = self.pre(obs)
+        t2 = time.perf_counter()
+        stages["preprocess (rest)"] = (t2 - t0) - sum(stages.values())
+        keys = (OBS_POINTCLOUD, "observation.state")
+        prev = self.prev or out
+        batch = {k: torch.stack([prev[k], out[k]], dim=1) for k in keys}
+        self.prev = out
+        chunk = self.policy.predict_action_chunk(batch)
+        t3 = time.perf_counter()
+        stages["network"] = t3 - t2
+        self.post(chunk).numpy()
+        stages["postprocess"] = time.perf_counter() - t3
+        return stages
+
+
+def straightforward(calib, box, fps_fn):
+    """The numpy path without reductions: all pixels, full resolution, FPS over every cropped point."""
+    from lerobot_pocketdp3.pointcloud import camera_rays, crop_to_box, depth_in_metres, depth_to_world_points
+
+    rays = camera_rays(calib.intrinsics)
+    pose = calib.pose()
+
+    def run(depth, stages):
+        t0 = time.perf_counter()
+        d = depth_in_metres(depth[..., 0], depth_scale=calib.depth_scale)
+        t1 = time.perf_counter()
+        pts = depth_to_world_points(d, calib.intrinsics, pose, rays)
+        t2 = time.perf_counter()
+        cropped = crop_to_box(pts, box)
+        t3 = time.perf_counter()
+        stages["_points"] = fps_fn(cropped)
+        t4 = time.perf_counter()
+        stages.update(units=t1 - t0, backproject=t2 - t1, crop=t3 - t2, thin=0.0, fps=t4 - t3)
+
+    return run
+
+
+def main() -> None:
+    parser = base_parser(__doc__.split("\n")[0])
+    parser.add_argument("--calls", type=int, default=300, help="timed calls per chain (default 300)")
+    parser.add_argument("--numpy-fps-calls", type=int, default=10, help="timed calls of the numpy FPS chain")
+    args = parser.parse_args()
+    device = setup(args)
+    calls = 20 if args.quick else args.calls
+    frames, states, calib, box = render_frames(8 if args.quick else 40, 480, 640)
+
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
+    from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+    from lerobot_pocketdp3.pointcloud import farthest_point_sampling
+    from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
+
+    torch.manual_seed(0)
+    stats = {"observation.state": {"min": torch.full((9,), -1.0), "max": torch.ones(9)},
+             "action": {"min": -torch.ones(4), "max": torch.ones(4)}}
+    inputs = {KEY: PolicyFeature(FeatureType.VISUAL, (1, 480, 640)),
+              "observation.state": PolicyFeature(FeatureType.STATE, (9,))}
+    outputs = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+    cfg = PocketDP3Config(variant="tiny", num_inference_steps=2, device=str(device), input_features=inputs,
+                          output_features=outputs, depth_key=KEY, depth_camera=calib.to_dict(),
+                          depth_box=(*box.low, *box.high))
+    policy = PocketDP3Policy(cfg).to(device).eval()
+    pre, post = make_pocketdp3_pre_post_processors(cfg, dataset_stats=stats)
+    # The baselines feed points into the same preprocessor (its depth step passes existing points through).
+    chains = {
+        "ours: stride 4, thin to 2048, FPS (the depth step)": (Chain(policy, pre, post), calls),
+        "straightforward: every pixel, FPS (fpsample) over all cropped points": (
+            Chain(policy, pre, post, straightforward(calib, box, lambda p: farthest_point_sampling(p, 512))), calls),
+        "straightforward with a numpy FPS loop": (
+            Chain(policy, pre, post, straightforward(calib, box, lambda p: numpy_fps(p, 512))),
+            2 if args.quick else args.numpy_fps_calls),
+    }
+    machine = machine_info(device)
+    results = {}
+    for name, (chain, n) in chains.items():
+        for i in range(3):  # warm-up
+            chain(frames[i % len(frames)], states[i % len(states)])
+        per_stage: dict[str, list[float]] = {}
+        totals = []
+        for i in range(n):
+            st = chain(frames[i % len(frames)], states[i % len(states)])
+            for k, v in st.items():
+                per_stage.setdefault(k, []).append(v)
+            totals.append(sum(st.values()))
+        results[name] = {"total": summarize(totals), "stages": {k: summarize(v) for k, v in per_stage.items()}}
+    ours = next(iter(results.values()))["total"]["median_ms"]
+    order = (*STAGES, "preprocess (rest)", "network", "postprocess")
+    headers = ["chain", *order, "total median", "total p90", "total / ours"]
+    rows = []
+    for name, r in results.items():
+        rows.append([name, *[fmt(r["stages"][k]["median_ms"]) for k in order], f"**{fmt(r['total']['median_ms'])}**",
+                     fmt(r["total"]["p90_ms"]), f"{r['total']['median_ms'] / ours:.2f}x"])
+    body = (f"Medians in ms, batch 1, PocketDP3-tiny with 2 DDIM steps; {len(frames)} frames of a {TASK} expert "
+            f"episode at 480 x 640 (uint16 mm), cycled; {calls} calls per chain "
+            f"({chains['straightforward with a numpy FPS loop'][1]} for the numpy FPS loop). Stage medians do not "
+            "add up to the total median exactly.\n\n" + md_table(headers, rows))
+    write_results(args, "depth_latency", "640 x 480 depth -> 512 points -> action chunk", body,
+                  {"results": results, "frames": len(frames), "task": TASK}, machine)
+
+
+if __name__ == "__main__":
+    main()
