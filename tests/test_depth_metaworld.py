@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from lerobot_pocketdp3.camera import read_dataset_calibration
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
@@ -63,8 +64,6 @@ def test_env_raw_depth_through_the_step_matches_the_env_points():
     cfg = MetaWorldPointCloudEnvConfig(task=TASK, use_depth=True, depth_height=DH, depth_width=DW)
     assert "pointcloud" not in cfg.features and cfg.features["depth"].shape == (DH, DW, 1)
     pre, _ = cfg.get_env_processors()
-    import torch
-
     out = pre({"observation.depth": torch.zeros(1, DH, DW, 1), "observation.state": torch.zeros(1, 9)})
     assert DEPTH_KEY in out and "observation.depth" not in out
 
@@ -118,3 +117,30 @@ def test_lerobot_train_on_the_fly_then_lerobot_eval_on_raw_depth(recorded, tmp_p
     ])
     result = json.loads((out / "eval_info.json").read_text())
     assert result["overall"]["n_episodes"] == 1
+
+    # The robot loop's dry run replays the recorded episode through the same preprocessing and policy.
+    rollout = _run([sys.executable, str(Path(__file__).parents[1] / "examples" / "robot_rollout.py"),
+                    "--policy", str(ckpt), "--dry-run-root", str(root), "--dry-run-repo-id", "local/mw-depth",
+                    "--max-steps", "3"])
+    lines = [line for line in rollout.stdout.splitlines() if line.startswith("step ")]
+    assert len(lines) == 3 and all("depth->points" in line and "fps" in line and "total" in line for line in lines)
+    assert "(new chunk)" in lines[0] and "mean_abs_action_error" in rollout.stdout
+
+    # lerobot-rollout's own inference engine takes the plugin checkpoint and a camera's raw uint16 depth.
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.rollout.inference.sync import SyncInferenceEngine
+    from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
+
+    from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+    from lerobot_pocketdp3.record_metaworld_depth import ACTION_NAMES, STATE_NAMES
+
+    policy = PocketDP3Policy.from_pretrained(ckpt)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    obs_hw = {**{n: float for n in STATE_NAMES}, "corner2_depth": (DH, DW, 1)}
+    features = {**hw_to_dataset_features(obs_hw, "observation"),
+                **hw_to_dataset_features({n: float for n in ACTION_NAMES}, "action")}
+    engine = SyncInferenceEngine(policy, pre, post, features, list(ACTION_NAMES), task=TASK, device="cpu",
+                                 robot_type="sawyer")
+    robot_obs = {**{n: 0.1 for n in STATE_NAMES}, "corner2_depth": np.full((DH, DW, 1), 900, dtype=np.uint16)}
+    action = engine.get_action(build_dataset_frame(features, robot_obs, prefix="observation"))
+    assert action.shape == (4,) and torch.isfinite(action).all()
