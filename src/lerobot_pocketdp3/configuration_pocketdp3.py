@@ -95,7 +95,6 @@ class PocketDP3Config(PreTrainedConfig):
         check_finite_every_step: Check every training batch for NaN and inf. Off (the default), only the first
             two training batches of a run and every inference call are checked: the check reads a value back
             from the device, which on a GPU stalls the training step until the device catches up.
-
         depth_key: Depth observation to turn into `observation.pointcloud` by the processor step
             `pocketdp3_depth_to_pointcloud` (e.g. "observation.images.top_depth", as lerobot-record names a
             RealSense's depth). None (default): the data already holds point clouds.
