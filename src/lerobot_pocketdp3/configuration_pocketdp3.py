@@ -42,6 +42,10 @@ class PocketDP3Config(PreTrainedConfig):
         pointnet_hidden_dims: Widths of the per-point MLP of the point-cloud encoder.
         encoder_output_dim: Output size of the point-cloud encoder after max-pooling and projection.
         state_mlp_dims: Widths of the state MLP; the last one is its output size.
+        pointnet_winners_backward: Training speed-up of the point-cloud encoder, the same loss and gradients
+            to float rounding: the per-point MLP runs over all points without autograd, then with autograd
+            over only the points that win some channel of the max-pool (the only ones max-pooling sends
+            gradient to). False runs autograd over all points (the official code's way).
         hidden_size: Width of the Diffusion Mixer tokens. None takes it from `variant`.
         num_blocks: Number of DiM blocks (K in the paper).
         mlp_ratio: Expansion ratio of the channel and modulation MLPs (the temporal MLP expands the
@@ -90,6 +94,7 @@ class PocketDP3Config(PreTrainedConfig):
     pointnet_hidden_dims: tuple[int, ...] = (64, 128, 256)
     encoder_output_dim: int = 64
     state_mlp_dims: tuple[int, ...] = (64, 64)
+    pointnet_winners_backward: bool = True
 
     # Diffusion Mixer.
     hidden_size: int | None = None

@@ -35,9 +35,16 @@ class PointCloudEncoder(nn.Module):
     """Per-point MLP (Linear, LayerNorm, ReLU), max-pool over points, Linear + LayerNorm projection.
 
     (B, N, C) -> (B, out_dim)
+
+    With `winners_backward` (the default), a forward pass with autograd on does the per-point MLP twice:
+    once over all points without autograd, to find each channel's arg-max point, then with autograd over the
+    winning points only (each appears once), whose features are pooled by gathering. Max-pooling sends each
+    channel's gradient to its one arg-max point, so the points that win no channel get no gradient: the
+    loss and every gradient are those of the dense path (`winners_backward=False`), up to float rounding,
+    with the backward pass on a fraction of the points (about 30% of 512 here).
     """
 
-    def __init__(self, in_channels: int, hidden_dims: tuple[int, ...], out_dim: int):
+    def __init__(self, in_channels: int, hidden_dims: tuple[int, ...], out_dim: int, winners_backward: bool = True):
         super().__init__()
         layers: list[nn.Module] = []
         width = in_channels
@@ -46,13 +53,53 @@ class PointCloudEncoder(nn.Module):
             width = h
         self.point_mlp = nn.Sequential(*layers)
         self.projection = nn.Sequential(nn.Linear(width, out_dim), nn.LayerNorm(out_dim))
+        self.winners_backward = winners_backward
+
+    CPU_CHUNK_POINTS = 4096
 
     def forward(self, points: Tensor) -> Tensor:
-        features = self.point_mlp(points)  # (B, N, hidden_dims[-1])
+        if self.winners_backward and torch.is_grad_enabled():
+            return self.projection(self._max_pool_through_winners(points))
+        if not torch.is_grad_enabled():
+            return self.projection(self._max_pool_no_grad(points)[0])
         # torch.max, as the official code: its backward sends each channel's gradient to one arg-max point
         # through the saved indices, about 1.2x faster per training step here than amax's tie-spreading
         # backward (benchmarks/encoder_speedups.py); ties only occur at ReLU's zeros, where both give 0.
-        return self.projection(torch.max(features, dim=-2).values)  # (B, out_dim)
+        return self.projection(torch.max(self.point_mlp(points), dim=-2).values)  # (B, out_dim)
+
+    def _max_pool_no_grad(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """Max-pooled features (B, C') and their arg-max points (B, C'), without autograd.
+
+        The same values as `point_mlp` then `torch.max`: the ReLUs run in place, and the last one after the
+        pooling (ReLU commutes with max; where a channel's maximum is <= 0 its pooled value is 0 either way).
+        On a CPU the clouds go through in chunks of about CPU_CHUNK_POINTS points, whose activations stay in
+        the cache (1.8x faster here for 64 x 2 clouds of 512 points; the same values).
+        """
+        b, n = points.shape[:2]
+        if points.device.type == "cpu" and b * n > self.CPU_CHUNK_POINTS:
+            pooled = [self._max_pool_no_grad(chunk) for chunk in points.split(max(1, self.CPU_CHUNK_POINTS // n))]
+            return torch.cat([v for v, _ in pooled]), torch.cat([i for _, i in pooled])
+        layers = list(self.point_mlp)
+        with torch.no_grad():
+            x = points
+            for i in range(0, len(layers), 3):
+                x = layers[i + 1](layers[i](x))  # Linear, LayerNorm
+                if i + 3 < len(layers):
+                    x = x.relu_()
+            values, indices = torch.max(x, dim=-2)  # (B, C')
+            return values.relu_(), indices
+
+    def _max_pool_through_winners(self, points: Tensor) -> Tensor:
+        """(B, N, C) -> max-pooled features (B, C'), with autograd through the winning points only."""
+        b, n, c = points.shape
+        _, indices = self._max_pool_no_grad(points)  # (B, C')
+        flat = (indices + n * torch.arange(b, device=points.device)[:, None]).reshape(-1)  # (B*C',) into B*N
+        is_winner = torch.zeros(b * n, dtype=torch.bool, device=points.device)
+        is_winner[flat] = True
+        winners = is_winner.nonzero().squeeze(1)  # (K,) sorted
+        slot = torch.cumsum(is_winner, dim=0) - 1  # (B*N,): row of each winning point in `winners`
+        features = self.point_mlp(points.reshape(b * n, c)[winners])  # (K, C')
+        return torch.gather(features, 0, slot[flat].view(b, -1))  # (B, C')
 
 
 class StateEncoder(nn.Module):
@@ -83,7 +130,8 @@ class ObservationEncoder(nn.Module):
         super().__init__()
         self.point_channels = config.point_channels
         self.pointcloud = PointCloudEncoder(
-            self.point_channels, config.pointnet_hidden_dims, config.encoder_output_dim
+            self.point_channels, config.pointnet_hidden_dims, config.encoder_output_dim,
+            winners_backward=config.pointnet_winners_backward,
         )
         state_ft = config.robot_state_feature
         self.state = StateEncoder(state_ft.shape[0], config.state_mlp_dims) if state_ft is not None else None
@@ -134,9 +182,13 @@ class MixerBlock(nn.Module):
         self.modulation = _mlp(hidden_size, hidden_size * mlp_ratio, 3 * hidden_size)
 
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
+        return self.mix(x, self.modulation(c).unsqueeze(1))
+
+    def mix(self, x: Tensor, modulation: Tensor) -> Tensor:
+        """x (B, H, D), the condition's modulation (B, 1, 3D) -> (B, H, D)."""
         x = x + self.temporal_mlp(self.norm_temporal(x).transpose(1, 2)).transpose(1, 2)
         x = x + self.channel_mlp(self.norm_channel(x))
-        gate, scale, shift = self.modulation(c).unsqueeze(1).chunk(3, dim=-1)  # 3 x (B, 1, D)
+        gate, scale, shift = modulation.chunk(3, dim=-1)  # 3 x (B, 1, D)
         return x + gate * (x * (1 + scale) + shift)
 
 
@@ -169,6 +221,23 @@ class DiffusionMixer(nn.Module):
             x = block(x, c)
         return self.output_proj(x)
 
+    def modulations(self, timesteps: Tensor, global_cond: Tensor) -> list[Tensor]:
+        """Inference: the blocks' modulations for S fixed timesteps at once, (S,), (B, G) -> K x (S, B, 1, 3D).
+
+        The condition depends on the timestep and the observation only, so a whole DDIM run needs one
+        timestep MLP, one condition projection and one modulation MLP per block, batched over the steps.
+        """
+        t = self.timestep_proj(self.timestep_mlp(sinusoidal_embedding(timesteps, self.timestep_embed_dim)))
+        c = t[:, None] + self.cond_proj(global_cond)[None]  # (S, B, D)
+        return [block.modulation(c).unsqueeze(2) for block in self.blocks]
+
+    def denoise(self, sample: Tensor, modulations: list[Tensor]) -> Tensor:
+        """Inference: forward() with the blocks' modulations given, (B, H, A), K x (B, 1, 3D) -> (B, H, A)."""
+        x = self.input_proj(sample)  # (B, H, D)
+        for block, modulation in zip(self.blocks, modulations, strict=True):
+            x = block.mix(x, modulation)
+        return self.output_proj(x)
+
 
 # --------------------------------------------------------------------------------------------------
 # Model: encoder + denoiser + loss + sampler
@@ -187,6 +256,46 @@ def make_noise_scheduler(config: PocketDP3Config) -> DDIMScheduler:
         steps_offset=config.steps_offset,
         prediction_type=config.prediction_type,
     )
+
+
+class DDIMStep:
+    """diffusers' ``DDIMScheduler.step`` (eta = 0) at one fixed timestep, with no bookkeeping.
+
+    The coefficients are computed once, by the same float32 tensor operations as diffusers, and the step
+    then runs the same tensor operations in the same order: the result is the tensor diffusers returns
+    (tests/test_speed.py checks it). `pred` and `sample` are (B, H, A).
+    """
+
+    def __init__(self, scheduler: DDIMScheduler, timestep: int, num_inference_steps: int):
+        cfg = scheduler.config
+        if cfg.thresholding or cfg.prediction_type not in ("sample", "epsilon"):
+            raise ValueError(f"DDIMStep covers prediction_type 'sample' or 'epsilon' without thresholding, got "
+                             f"{cfg.prediction_type=}, {cfg.thresholding=}")
+        prev = timestep - cfg.num_train_timesteps // num_inference_steps
+        alpha = scheduler.alphas_cumprod[timestep]
+        alpha_prev = scheduler.alphas_cumprod[prev] if prev >= 0 else scheduler.final_alpha_cumprod
+        self.timestep = timestep
+        self.predicts_sample = cfg.prediction_type == "sample"
+        self.clip_range = cfg.clip_sample_range if cfg.clip_sample else None
+        self.sqrt_alpha = alpha**0.5
+        self.sqrt_beta = (1 - alpha) ** 0.5
+        self.sqrt_alpha_prev = alpha_prev**0.5
+        self.sqrt_beta_prev = (1 - alpha_prev) ** 0.5  # diffusers' (1 - alpha_prev - std**2) ** 0.5, std = 0
+
+    def __call__(self, pred: Tensor, sample: Tensor) -> Tensor:
+        if self.predicts_sample:
+            x0, eps = pred, (sample - self.sqrt_alpha * pred) / self.sqrt_beta
+        else:
+            x0, eps = (sample - self.sqrt_beta * pred) / self.sqrt_alpha, pred
+        if self.clip_range is not None:
+            x0 = x0.clamp(-self.clip_range, self.clip_range)
+        return self.sqrt_alpha_prev * x0 + self.sqrt_beta_prev * eps
+
+
+def ddim_steps(scheduler: DDIMScheduler, num_inference_steps: int) -> list[DDIMStep]:
+    """The scheduler's inference timesteps (``set_timesteps``) as DDIMSteps, first to last."""
+    scheduler.set_timesteps(num_inference_steps)
+    return [DDIMStep(scheduler, t, num_inference_steps) for t in scheduler.timesteps.tolist()]
 
 
 class PocketDP3Model(nn.Module):
@@ -220,7 +329,7 @@ class PocketDP3Model(nn.Module):
             return (loss * valid).sum() / (valid.sum() * loss.shape[-1]).clamp_min(1.0)
         return loss.mean()
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def sample(self, cond: Tensor, scheduler: DDIMScheduler, num_inference_steps: int,
                noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
         """DDIM sampling of an action chunk: condition (B, G) -> normalised actions (B, H, A)."""
@@ -233,10 +342,12 @@ class PocketDP3Model(nn.Module):
                 raise ValueError(f"`noise` must have shape {shape} (B, horizon, action dim), got "
                                  f"{tuple(noise.shape)}")
             x = noise.to(device=cond.device, dtype=cond.dtype)
-        scheduler.set_timesteps(num_inference_steps, device=cond.device)
-        for t in scheduler.timesteps:
-            pred = self.mixer(x, t.expand(b), cond)
-            x = scheduler.step(pred, t, x, generator=generator).prev_sample
+        steps = ddim_steps(scheduler, num_inference_steps)
+        timesteps = torch.tensor([step.timestep for step in steps], device=cond.device)  # (S,)
+        modulations = self.mixer.modulations(timesteps, cond)  # K x (S, B, 1, 3D)
+        for i, step in enumerate(steps):
+            pred = self.mixer.denoise(x, [m[i] for m in modulations])
+            x = step(pred, x)
         return x
 
 
@@ -362,7 +473,7 @@ class PocketDP3Policy(PreTrainedPolicy):
 
     # ---- Inference -------------------------------------------------------------------------------
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
                              generator: torch.Generator | None = None) -> Tensor:
         """Samples `n_action_steps` normalised actions (B, n_action_steps, A).

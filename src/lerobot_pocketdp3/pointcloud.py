@@ -234,6 +234,27 @@ def crop_to_box(points: NDArray, box: CropBox) -> FloatArray:
     return pts[inside]
 
 
+def _world_points_in_box(depth: NDArray, intrinsics: CameraIntrinsics, pose: CameraPose, box: CropBox,
+                         rays: FloatArray) -> FloatArray:
+    """``crop_to_box(depth_to_world_points(depth, ...), box)`` in one pass: the same (K, 3) array.
+
+    Every pixel is transformed (the valid ones are nearly all of them in a simulator frame), and one mask,
+    valid depth and inside the box, selects the rows: one gather instead of three. The per-pixel products
+    and the (H*W, 3) @ (3, 3) product are those of the two-stage path, so the values are the same.
+    """
+    d = np.asarray(depth)
+    _check_depth(d, intrinsics)
+    d = d.astype(np.float32, copy=False)
+    rot = pose.rotation_array.astype(np.float32)
+    pos = pose.position_array.astype(np.float32)
+    world = (rays * d[..., None]).reshape(-1, 3) @ rot.T + pos  # (H*W, 3)
+    x, y, z = world[:, 0], world[:, 1], world[:, 2]
+    (lx, ly, lz), (hx, hy, hz) = np.float32(box.low), np.float32(box.high)
+    keep = (x >= lx) & (x <= hx) & (y >= ly) & (y <= hy) & (z >= lz) & (z <= hz)
+    keep &= ((d > 0) & (d < np.inf)).reshape(-1)  # valid depth: finite and positive
+    return world[keep]
+
+
 def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7) -> FloatArray:
     """Farthest point sampling with a fixed start, so the same cloud always gives the same sample.
 
@@ -339,6 +360,10 @@ class PointCloudPipeline:
             points, self.n_points, min_points=self.min_points, box=self.box, h=self.fps_tree_height
         )
 
+    def world_points_in_box(self, depth: NDArray) -> FloatArray:
+        """Stages 1 and 2 fused: (H, W) depth -> (K, 3), the same array as ``crop(world_points(depth))``."""
+        return _world_points_in_box(depth, self.intrinsics, self.pose, self.box, self.rays)
+
     def __call__(self, depth: NDArray) -> FloatArray:
         """(H, W) metric depth -> (n_points, 3) float32 world points."""
-        return self.sample(self.crop(self.world_points(depth)))
+        return self.sample(self.world_points_in_box(depth))

@@ -46,9 +46,8 @@ from lerobot_pocketdp3.pointcloud import (  # noqa: E402
     DEFAULT_MIN_POINTS,
     CameraIntrinsics,
     CameraPose,
+    _world_points_in_box,
     camera_rays,
-    crop_to_box,
-    depth_to_world_points,
     sample_fixed_size,
 )
 
@@ -154,20 +153,20 @@ class _Simulation:
         if self.fast_render:
             for flag in _FAST_RENDER_OFF_FLAGS:
                 r.scene.flags[getattr(self._mujoco.mjtRndFlag, flag)] = False
-        image = r.render().copy() if rgb else None
+        image = r.render() if rgb else None  # render() returns a new array each call
         depth_image = None
         if depth:
             r.enable_depth_rendering()
             try:
-                depth_image = r.render().copy()
+                depth_image = r.render()
             finally:
                 r.disable_depth_rendering()
         return image, depth_image
 
     def pointcloud(self, depth: np.ndarray) -> np.ndarray:
         """(H, W) depth -> (n_points, 3) float32."""
-        points = depth_to_world_points(depth, self.intrinsics, self.camera_pose(), self.rays)
-        cropped = crop_to_box(points, self.row.box)
+        # Back-projection and crop in one pass: the same points as crop_to_box(depth_to_world_points(...)).
+        cropped = _world_points_in_box(depth, self.intrinsics, self.camera_pose(), self.row.box, self.rays)
         try:
             return sample_fixed_size(cropped, self.n_points, min_points=DEFAULT_MIN_POINTS, box=self.row.box)
         except ValueError as err:

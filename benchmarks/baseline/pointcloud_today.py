@@ -1,0 +1,347 @@
+"""FROZEN COPY (benchmarks/baseline): src/lerobot_pocketdp3/pointcloud.py as of commit 8f0f516, the baseline
+of the speed benchmarks. Do not edit.
+
+Depth image -> world-frame point cloud of a fixed size.
+
+This module knows no simulator: it serves MuJoCo scenes (MetaWorld, Adroit, ...) and real depth
+cameras alike. The pipeline has three public stages so that a benchmark can time each one:
+
+1. :func:`depth_to_world_points` back-projects a metric depth image (H, W) through pinhole
+   intrinsics and a camera pose into world points (M, 3);
+2. :func:`crop_to_box` keeps the points inside an axis-aligned workspace box;
+3. :func:`sample_fixed_size` brings the survivors to exactly N points by farthest point sampling
+   (``fpsample``), with the few-points rule below.
+
+Conventions
+-----------
+* Depth is *metric depth along the optical axis* (what ``mujoco.Renderer`` returns in depth mode
+  and what most depth cameras report), not the range along the ray. Non-finite and non-positive
+  values mean "no measurement" and are dropped.
+* Image row 0 is the *top* of the image, column 0 the left.
+* The camera frame is MuJoCo's / OpenGL's: x to the right of the image, y up, and the camera looks
+  along -z. A pixel (row v, column u) at depth d is therefore the camera-frame point
+  ``((u - cx) * d / fx, -(v - cy) * d / fy, -d)``.
+* The pose maps camera to world: ``p_world = rotation @ p_cam + position``. In MuJoCo this is
+  ``data.cam_xpos[i]`` and ``data.cam_xmat[i].reshape(3, 3)`` (its columns are the camera axes).
+
+Few-points rule
+---------------
+When K points survive the crop and K < N:
+
+* K >= ``min_points``: all K points are kept and repeated cyclically until there are N (point
+  ``i`` of the output is input point ``i mod K``). Repeating real points, rather than DP3's zero
+  padding, invents no geometry: a max-pooling point encoder computes exactly the same feature for
+  the repeated cloud as for the K points alone.
+* K < ``min_points`` (in particular K = 0): :class:`ValueError` naming K, the minimum and the box,
+  because such a frame almost certainly means a wrong camera pose or crop box.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "DEFAULT_MIN_POINTS",
+    "CameraIntrinsics",
+    "CameraPose",
+    "CropBox",
+    "PointCloudPipeline",
+    "camera_rays",
+    "crop_to_box",
+    "depth_to_camera_points",
+    "depth_to_world_points",
+    "farthest_point_sampling",
+    "sample_fixed_size",
+]
+
+DEFAULT_MIN_POINTS = 32
+"""Fewest points a crop may leave before :func:`sample_fixed_size` refuses the frame."""
+
+FloatArray = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics in pixels for an image of ``height`` x ``width``.
+
+    ``cx``/``cy`` are measured in pixel indices, so the centre of a W-pixel-wide image is
+    ``cx = (W - 1) / 2`` (pixel ``u`` covers [u, u+1) on the sensor and is sampled at its centre).
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"image size must be positive, got width={self.width}, height={self.height}")
+        if not (self.fx > 0 and self.fy > 0):
+            raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+
+    @classmethod
+    def from_fovy(cls, fovy_deg: float, width: int, height: int) -> CameraIntrinsics:
+        """Square-pixel intrinsics from a vertical field of view, as MuJoCo cameras define them.
+
+        The focal length is ``f = height / (2 tan(fovy / 2))`` for both axes and the principal point
+        is the image centre.
+        """
+        if not 0.0 < fovy_deg < 180.0:
+            raise ValueError(f"fovy must be in (0, 180) degrees, got {fovy_deg}")
+        f = height / (2.0 * math.tan(math.radians(fovy_deg) / 2.0))
+        return cls(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=width, height=height)
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """Camera-to-world transform: ``p_world = rotation @ p_cam + position``.
+
+    ``position`` is (3,); ``rotation`` is (3, 3) with the camera's x, y, z axes (in world
+    coordinates) as its columns.
+    """
+
+    position: tuple[float, float, float]
+    rotation: tuple[tuple[float, float, float], ...]
+
+    def __post_init__(self) -> None:
+        pos = np.asarray(self.position, dtype=np.float64)
+        rot = np.asarray(self.rotation, dtype=np.float64)
+        if pos.shape != (3,):
+            raise ValueError(f"camera position must have shape (3,), got {pos.shape}")
+        if rot.shape != (3, 3):
+            raise ValueError(f"camera rotation must have shape (3, 3), got {rot.shape}")
+        if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-5):
+            raise ValueError(f"camera rotation is not orthonormal: {rot.tolist()}")
+
+    @classmethod
+    def from_arrays(cls, position: NDArray, rotation: NDArray) -> CameraPose:
+        """From a (3,) position and a (3, 3) rotation (or its row-major flattening, (9,))."""
+        pos = np.asarray(position, dtype=np.float64).reshape(-1)
+        rot = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
+        return cls(position=tuple(pos.tolist()), rotation=tuple(tuple(r) for r in rot.tolist()))
+
+    @property
+    def position_array(self) -> NDArray[np.float64]:
+        """(3,) float64."""
+        return np.asarray(self.position, dtype=np.float64)
+
+    @property
+    def rotation_array(self) -> NDArray[np.float64]:
+        """(3, 3) float64."""
+        return np.asarray(self.rotation, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class CropBox:
+    """Axis-aligned box in world coordinates; bounds are inclusive. ``low``/``high`` are (3,)."""
+
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        if len(self.low) != 3 or len(self.high) != 3:
+            raise ValueError(f"crop box bounds must have 3 values each, got low={self.low}, high={self.high}")
+        if any(lo >= hi for lo, hi in zip(self.low, self.high, strict=True)):
+            raise ValueError(f"crop box needs low < high on every axis, got low={self.low}, high={self.high}")
+
+    def __str__(self) -> str:
+        lo, hi = self.low, self.high
+        return f"x [{lo[0]:g}, {hi[0]:g}], y [{lo[1]:g}, {hi[1]:g}], z [{lo[2]:g}, {hi[2]:g}]"
+
+
+def _check_depth(depth: NDArray, intrinsics: CameraIntrinsics) -> None:
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a 2-d (H, W) image, got shape {depth.shape}")
+    if depth.shape != (intrinsics.height, intrinsics.width):
+        raise ValueError(
+            f"depth has shape {depth.shape} but the intrinsics are for "
+            f"(H, W) = ({intrinsics.height}, {intrinsics.width})"
+        )
+
+
+def camera_rays(intrinsics: CameraIntrinsics) -> FloatArray:
+    """Per-pixel camera-frame point at unit depth, (H, W, 3) float32: ``((u-cx)/fx, -(v-cy)/fy, -1)``.
+
+    Multiplying by the depth image gives camera-frame points; a pipeline computes this once.
+    """
+    v, u = np.meshgrid(
+        np.arange(intrinsics.height, dtype=np.float64),
+        np.arange(intrinsics.width, dtype=np.float64),
+        indexing="ij",
+    )
+    rays = np.stack(
+        [(u - intrinsics.cx) / intrinsics.fx, -(v - intrinsics.cy) / intrinsics.fy, -np.ones_like(u)],
+        axis=-1,
+    )
+    return rays.astype(np.float32)
+
+
+def depth_to_camera_points(depth: NDArray, intrinsics: CameraIntrinsics, rays: FloatArray | None = None) -> FloatArray:
+    """Back-project valid depth pixels into the camera frame.
+
+    Args:
+        depth: (H, W) metric depth; non-finite or non-positive pixels are dropped.
+        intrinsics: the camera's intrinsics.
+        rays: optional precomputed :func:`camera_rays` (H, W, 3).
+
+    Returns:
+        (M, 3) float32 camera-frame points, in row-major pixel order.
+    """
+    depth = np.asarray(depth)
+    _check_depth(depth, intrinsics)
+    if rays is None:
+        rays = camera_rays(intrinsics)
+    d = depth.astype(np.float32, copy=False)
+    valid = np.isfinite(d) & (d > 0)
+    return rays[valid] * d[valid][:, None]
+
+
+def depth_to_world_points(
+    depth: NDArray,
+    intrinsics: CameraIntrinsics,
+    pose: CameraPose,
+    rays: FloatArray | None = None,
+) -> FloatArray:
+    """Back-project a depth image into world coordinates.
+
+    Args:
+        depth: (H, W) metric depth along the optical axis, row 0 at the top.
+        intrinsics: the camera's intrinsics.
+        pose: camera-to-world pose (MuJoCo/OpenGL camera frame: looks along -z, y up).
+        rays: optional precomputed :func:`camera_rays` (H, W, 3).
+
+    Returns:
+        (M, 3) float32 world points, one per valid pixel.
+    """
+    cam = depth_to_camera_points(depth, intrinsics, rays)
+    rot = pose.rotation_array.astype(np.float32)
+    pos = pose.position_array.astype(np.float32)
+    return cam @ rot.T + pos
+
+
+def crop_to_box(points: NDArray, box: CropBox) -> FloatArray:
+    """Keep the points inside ``box`` (inclusive bounds). (M, 3) -> (K, 3) float32, K <= M."""
+    pts = np.asarray(points, dtype=np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (M, 3), got {pts.shape}")
+    low = np.asarray(box.low, dtype=np.float32)
+    high = np.asarray(box.high, dtype=np.float32)
+    inside = np.all((pts >= low) & (pts <= high), axis=1)
+    return pts[inside]
+
+
+def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7) -> FloatArray:
+    """Farthest point sampling with a fixed start, so the same cloud always gives the same sample.
+
+    Uses ``fpsample.bucket_fps_kdline_sampling`` (bucket FPS on a KD-tree of height ``h``; the
+    fastest variant, about 5 ms for 16k -> 512 on one CPU core). The tree height is lowered for
+    clouds smaller than ``2**h`` points.
+
+    Args:
+        points: (M, 3) points, M >= ``n_samples``.
+        n_samples: number of points to keep.
+        h: KD-tree height of the bucket method.
+
+    Returns:
+        (n_samples, 3) float32, a subset of ``points`` (every point when ``n_samples == M``).
+    """
+    import fpsample
+
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (M, 3), got {pts.shape}")
+    if not 0 < n_samples <= len(pts):
+        raise ValueError(f"cannot sample {n_samples} points from a cloud of {len(pts)}")
+    if n_samples == len(pts):
+        return pts.copy()
+    if n_samples == 1:
+        return pts[:1].copy()
+    # fpsample requires 2**h <= M.
+    height = max(1, min(h, int(math.log2(len(pts)))))
+    # start_idx fixed: left as None, fpsample picks a random start point.
+    idx = fpsample.bucket_fps_kdline_sampling(pts, n_samples, h=height, start_idx=0)
+    return pts[np.asarray(idx, dtype=np.int64)]
+
+
+def sample_fixed_size(
+    points: NDArray,
+    n_points: int,
+    *,
+    min_points: int = DEFAULT_MIN_POINTS,
+    box: CropBox | None = None,
+    h: int = 7,
+) -> FloatArray:
+    """Bring a cropped cloud (K, 3) to exactly (n_points, 3) float32 (see the module's few-points rule).
+
+    Args:
+        points: (K, 3) points that survived the crop.
+        n_points: N, the output size.
+        min_points: fewest points accepted; fewer raises :class:`ValueError`.
+        box: the crop box, named in the error message when given.
+        h: KD-tree height for :func:`farthest_point_sampling`.
+    """
+    if n_points <= 0:
+        raise ValueError(f"n_points must be positive, got {n_points}")
+    pts = np.asarray(points, dtype=np.float32)
+    k = len(pts)
+    need = max(1, min(min_points, n_points))
+    if k < need:
+        where = f" inside the crop box {box}" if box is not None else ""
+        raise ValueError(
+            f"only {k} points{where}, fewer than the minimum of {need}: check the camera pose and the crop box"
+        )
+    if k >= n_points:
+        return farthest_point_sampling(pts, n_points, h=h)
+    return pts[np.arange(n_points) % k]
+
+
+@dataclass(frozen=True)
+class PointCloudPipeline:
+    """Depth (H, W) -> (n_points, 3) float32 world points: back-project, crop, sample.
+
+    The per-pixel rays are computed once per pipeline. The stages are the module-level functions,
+    so a benchmark can time them one by one.
+    """
+
+    intrinsics: CameraIntrinsics
+    pose: CameraPose
+    box: CropBox
+    n_points: int = 512
+    min_points: int = DEFAULT_MIN_POINTS
+    fps_tree_height: int = 7
+
+    def __post_init__(self) -> None:
+        if self.n_points <= 0:
+            raise ValueError(f"n_points must be positive, got {self.n_points}")
+        if self.min_points < 1:
+            raise ValueError(f"min_points must be at least 1, got {self.min_points}")
+
+    @cached_property
+    def rays(self) -> FloatArray:
+        """(H, W, 3) float32 camera-frame rays at unit depth."""
+        return camera_rays(self.intrinsics)
+
+    def world_points(self, depth: NDArray) -> FloatArray:
+        """Stage 1: (H, W) depth -> (M, 3) world points."""
+        return depth_to_world_points(depth, self.intrinsics, self.pose, self.rays)
+
+    def crop(self, points: NDArray) -> FloatArray:
+        """Stage 2: (M, 3) -> (K, 3) points inside the box."""
+        return crop_to_box(points, self.box)
+
+    def sample(self, points: NDArray) -> FloatArray:
+        """Stage 3: (K, 3) -> (n_points, 3) by farthest point sampling and the few-points rule."""
+        return sample_fixed_size(
+            points, self.n_points, min_points=self.min_points, box=self.box, h=self.fps_tree_height
+        )
+
+    def __call__(self, depth: NDArray) -> FloatArray:
+        """(H, W) metric depth -> (n_points, 3) float32 world points."""
+        return self.sample(self.crop(self.world_points(depth)))
