@@ -6,7 +6,7 @@ so every speed-up is a ratio against the implementation it replaced:
 * :mod:`benchmarks.baseline.modeling_pocketdp3_today`: the network, loss and sampler (``PocketDP3Policy`` of
   that commit; it loads the same state dict as today's policy);
 * :mod:`benchmarks.baseline.pointcloud_today`: the depth -> point-cloud stages;
-* :func:`render_today` (in :mod:`benchmarks.baseline.render_today`): the MetaWorld env's render call.
+* :mod:`benchmarks.baseline.metaworld_today`: the MetaWorld env's render and point-cloud methods.
 
 Do not edit them except to keep them importable.
 """

@@ -1,0 +1,317 @@
+"""Issue 12's speed-ups against today's implementation, side by side in one process on the same weights.
+
+"Today" is the frozen copy of the code before the speed-ups (``benchmarks/baseline``: the policy module, the
+point-cloud module and the MetaWorld env's render / point-cloud methods); "new" is the package as it is.
+Three parts, each interleaved over rounds so that load drift hits both alike:
+
+1. **Training**: samples/s of one step (loss forward + backward + AdamW step) under bf16 autocast, at batch 64 and
+   128, PocketDP3-tiny on synthetic normalised MetaWorld-shaped batches; also the new code with the dense
+   backward (``pointnet_winners_backward=False``), to show what the winners-only backward gives alone.
+2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
+   and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages;
+   plus the new code with an approximate FPS (``fps_tree_height`` 4 instead of 7: other points, an option).
+3. **Evaluation**: lerobot-eval's own ``eval_policy`` on a synchronous vector env of 20 MetaWorld assembly-v3
+   envs (evaluation scenes, seeds 1000-1019), an untrained tiny policy so that every episode runs its 200 steps,
+   under bf16 autocast as lerobot-eval runs a ``use_amp`` checkpoint; wall time with its stages (render,
+   points, policy, simulation). ``--skip-eval`` leaves it out (it needs MuJoCo rendering).
+
+    python -m benchmarks.speed [--device cuda] [--quick] [--skip-eval]
+
+On CUDA every path runs (the chunked no-grad pass and the fused crop are CPU-side choices: the first is
+skipped on CUDA, the second is numpy on the host either way); the evaluation part renders on the CPU.
+"""
+
+from __future__ import annotations
+
+import copy
+import statistics
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from benchmarks._common import (  # noqa: E402
+    OBS_POINTCLOUD,
+    OBS_STATE,
+    base_parser,
+    fmt,
+    machine_info,
+    md_table,
+    metaworld_like_stats,
+    pocketdp3_config,
+    setup,
+    summarize,
+    sync,
+    write_results,
+)
+from benchmarks.baseline import modeling_pocketdp3_today as today  # noqa: E402
+from benchmarks.baseline import pointcloud_today  # noqa: E402
+from benchmarks.latency import Stopwatch, synthetic_scene  # noqa: E402
+from benchmarks.train_throughput import synthetic_batch  # noqa: E402
+
+
+def _pair(variant: str, device, **kwargs):
+    """(today's policy, the new policy) with the same freshly initialised weights."""
+    from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+
+    torch.manual_seed(0)
+    new = PocketDP3Policy(pocketdp3_config(variant, device=str(device), **kwargs)).to(device)
+    old = today.PocketDP3Policy(pocketdp3_config(variant, device=str(device), **kwargs)).to(device)
+    old.load_state_dict(new.state_dict())
+    return old, new
+
+
+# --------------------------------------------------------------------------------------------------
+# 1. Training
+# --------------------------------------------------------------------------------------------------
+
+
+def bench_training(device, batch_sizes, rounds: int, per_round: int, warmup: int) -> tuple[list, dict]:
+    rows, data = [], {}
+    for bs in batch_sizes:
+        old, new = _pair("tiny", device)
+        dense = copy.deepcopy(new)
+        dense.model.obs_encoder.pointcloud.winners_backward = False
+        impls = {"today": old, "new": new, "new, dense backward": dense}
+        opts = {k: torch.optim.AdamW(p.model.parameters(), lr=1e-4, betas=(0.95, 0.999), eps=1e-8,
+                                     weight_decay=1e-8) for k, p in impls.items()}
+        for p in impls.values():
+            p.train()
+        batch = synthetic_batch(bs, device)
+
+        def step(name, impls=impls, opts=opts, batch=batch):
+            with torch.autocast(device.type, dtype=torch.bfloat16):
+                loss, _ = impls[name].forward(batch)
+            loss.backward()
+            opts[name].step()
+            opts[name].zero_grad(set_to_none=True)
+
+        for name in impls:
+            for _ in range(warmup):
+                step(name)
+        times = {k: [] for k in impls}
+        for _ in range(rounds):
+            for name in impls:
+                for _ in range(per_round):
+                    sync(device)
+                    t0 = time.perf_counter()
+                    step(name)
+                    sync(device)
+                    times[name].append(time.perf_counter() - t0)
+        base = statistics.median(times["today"])
+        for name, ts in times.items():
+            med = statistics.median(ts)
+            data[f"bs{bs}_{name}"] = {"batch_size": bs, "step": summarize(ts), "samples_per_s": bs / med,
+                                      "vs_today": base / med}
+            rows.append([name, bs, "bf16", fmt(1000 * med), fmt(bs / med, 1), f"{base / med:.2f}x", len(ts)])
+    return rows, data
+
+
+# --------------------------------------------------------------------------------------------------
+# 2. Latency
+# --------------------------------------------------------------------------------------------------
+
+
+class LatencyRunner:
+    """One implementation's batch-1 calls: model only and end to end (depth -> actions), with stages."""
+
+    def __init__(self, name: str, policy, fused: bool, pipe, depth, stats, device):
+        from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
+
+        self.name, self.policy, self.fused, self.pipe, self.depth, self.device = name, policy.eval(), fused, \
+            pipe, depth, device
+        self.pre, self.post = make_pocketdp3_pre_post_processors(policy.config, dataset_stats=stats)
+        self.state = torch.from_numpy(np.linspace(-0.3, 0.6, 9).astype(np.float32))
+        first = self.pre({OBS_POINTCLOUD: pipe(depth), OBS_STATE: self.state})
+        self.prev = first
+        self.model_batch = {k: torch.stack([first[k], first[k]], dim=1) for k in (OBS_POINTCLOUD, OBS_STATE)}
+
+    def model_only(self) -> dict[str, float]:
+        sw = Stopwatch(self.device)
+        self.policy.predict_action_chunk(self.model_batch)
+        sw.lap("total", synchronize=True)
+        return sw.stages
+
+    def end_to_end(self) -> dict[str, float]:
+        sw = Stopwatch(self.device)
+        if self.fused:
+            cropped = self.pipe.world_points_in_box(self.depth)
+            sw.lap("back-project + crop")
+        else:  # today's two stages, from the frozen module
+            p = self.pipe
+            world = pointcloud_today.depth_to_world_points(self.depth, p.intrinsics, p.pose, p.rays)
+            cropped = pointcloud_today.crop_to_box(world, p.box)
+            sw.lap("back-project + crop")
+        if self.fused:
+            cloud = self.pipe.sample(cropped)
+        else:
+            cloud = pointcloud_today.sample_fixed_size(cropped, self.pipe.n_points, min_points=self.pipe.min_points,
+                                                       box=self.pipe.box, h=self.pipe.fps_tree_height)
+        sw.lap("FPS")
+        obs = self.pre({OBS_POINTCLOUD: cloud, OBS_STATE: self.state})
+        batch = {k: torch.stack([self.prev[k], obs[k]], dim=1) for k in (OBS_POINTCLOUD, OBS_STATE)}
+        self.prev = obs
+        sw.lap("normalise", synchronize=True)
+        chunk = self.policy.predict_action_chunk(batch)
+        sw.lap("sampling", synchronize=True)
+        self.post(chunk).numpy()
+        sw.lap("unnormalise")
+        return sw.stages
+
+
+def bench_latency(device, n_calls: int, n_warmup: int, rounds: int) -> tuple[list, list, dict]:
+    from dataclasses import replace
+
+    from benchmarks.latency import measure
+
+    stats = metaworld_like_stats()
+    pipe, depth = synthetic_scene()
+    runners = []
+    for variant in ("tiny", "base"):
+        old, new = _pair(variant, device)
+        runners.append(LatencyRunner(f"today, {variant}", old, False, pipe, depth, stats, device))
+        runners.append(LatencyRunner(f"new, {variant}", new, True, pipe, depth, stats, device))
+        if variant == "tiny":
+            approx = LatencyRunner(f"new, {variant}, FPS tree height 4 (other points)", copy.deepcopy(new), True,
+                                   replace(pipe, fps_tree_height=4), depth, stats, device)
+            runners.append(approx)
+    for r in runners:
+        r.key = r.name
+    model, e2e = measure(runners, ("model_only", "end_to_end"), n_calls, n_warmup, rounds)
+    med = {r.name: (statistics.median(model[r.name]["total"]), statistics.median(e2e[r.name]["total"]))
+           for r in runners}
+    rows, stage_rows, data = [], [], {}
+    stage_names = ["back-project + crop", "FPS", "normalise", "sampling", "unnormalise"]
+    for r in runners:
+        variant = "base" if "base" in r.name else "tiny"
+        base_m, base_e = med[f"today, {variant}"]
+        m, e = med[r.name]
+        rows.append([r.name, fmt(1000 * m, 3), f"{m / base_m:.2f}x", fmt(1000 * e, 3), f"{e / base_e:.2f}x",
+                     len(model[r.name]["total"])])
+        stage_rows.append([r.name] + [fmt(1000 * statistics.median(e2e[r.name][s]), 3) for s in stage_names])
+        data[r.name] = {"model_only": summarize(model[r.name]["total"]), "end_to_end": summarize(e2e[r.name]["total"]),
+                        "model_vs_today": m / base_m, "e2e_vs_today": e / base_e,
+                        "stages": {s: summarize(e2e[r.name][s]) for s in stage_names}}
+    return rows, stage_rows, data
+
+
+# --------------------------------------------------------------------------------------------------
+# 3. Evaluation
+# --------------------------------------------------------------------------------------------------
+
+
+class StageClock:
+    """Wraps methods so that their wall time adds up under a stage name."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    def wrap(self, owner, attr: str, stage: str):
+        fn = getattr(owner, attr)
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[stage] += time.perf_counter() - t0
+
+        setattr(owner, attr, timed)
+        return fn
+
+
+def run_eval(policy, n_episodes: int, task: str, device, use_today_env: bool) -> dict:
+    import contextlib
+
+    from lerobot.scripts.lerobot_eval import eval_policy
+
+    from benchmarks.baseline.metaworld_today import patched_today
+    from lerobot_pocketdp3.envs import metaworld
+    from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
+
+    cfg = metaworld.MetaWorldPointCloudEnvConfig(task=task, use_pixels=False)
+    pre, post = make_pocketdp3_pre_post_processors(policy.config, dataset_stats=metaworld_like_stats())
+    env_pre, env_post = cfg.get_env_processors()
+    clock = StageClock()
+    ctx = patched_today() if use_today_env else contextlib.nullcontext()
+    with ctx:
+        sim = metaworld._Simulation
+        saved = {a: clock.wrap(sim, a, s) for a, s in (("render", "render"), ("pointcloud", "points"))}
+        saved_step = clock.wrap(metaworld.MetaWorldPointCloudEnv, "step", "env step (all)")
+        saved_reset = clock.wrap(metaworld.MetaWorldPointCloudEnv, "reset", "env reset (all)")
+        clock.wrap(policy, "select_action", "policy")
+        try:
+            vec = cfg.create_envs(n_episodes, use_async_envs=False)[task][0]
+            t0 = time.perf_counter()
+            with torch.no_grad(), torch.autocast(device_type=device.type):
+                info = eval_policy(vec, policy, env_pre, env_post, pre, post, n_episodes=n_episodes,
+                                   start_seed=1000)
+            wall = time.perf_counter() - t0
+            vec.close()
+        finally:
+            for a, fn in saved.items():
+                setattr(sim, a, fn)
+            metaworld.MetaWorldPointCloudEnv.step = saved_step
+            metaworld.MetaWorldPointCloudEnv.reset = saved_reset
+            del policy.select_action
+    s = dict(clock.seconds)
+    env_total = s.pop("env step (all)") + s.pop("env reset (all)")
+    s["simulation (env step and reset less render and points)"] = env_total - s["render"] - s["points"]
+    s["other (lerobot-eval loop, processors)"] = wall - sum(s.values())
+    return {"wall_s": wall, "stages_s": s, "pc_success": info["aggregated"]["pc_success"]}
+
+
+def bench_eval(device, n_episodes: int, task: str) -> tuple[list, dict]:
+    old, new = _pair("tiny", device)
+    results = {"today": run_eval(old, n_episodes, task, device, True),
+               "new": run_eval(new, n_episodes, task, device, False)}
+    stages = list(results["today"]["stages_s"])
+    rows = []
+    for name, r in results.items():
+        rows.append([name, fmt(r["wall_s"], 1), f"{r['wall_s'] / results['today']['wall_s']:.2f}x"]
+                    + [fmt(r["stages_s"][k], 1) for k in stages])
+    return [["Implementation", "Wall (s)", "vs today"] + [f"{k} (s)" for k in stages]] + rows, results
+
+
+def main() -> None:
+    parser = base_parser(__doc__.splitlines()[0])
+    parser.add_argument("--skip-eval", action="store_true", help="leave out the MetaWorld evaluation part")
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--task", default="assembly-v3")
+    args = parser.parse_args()
+    device = setup(args)
+    machine = machine_info(device)
+    quick = args.quick
+
+    t_rows, t_data = bench_training(device, (64, 128), rounds=2 if quick else 4, per_round=1 if quick else 3,
+                                    warmup=1 if quick else 2)
+    l_rows, s_rows, l_data = bench_latency(device, n_calls=20 if quick else 200, n_warmup=3 if quick else 20,
+                                           rounds=2 if quick else 5)
+    body = ("### Training (bf16 autocast, PocketDP3-tiny, synthetic batches)\n\n"
+            + md_table(["Implementation", "Batch", "Precision", "Step median (ms)", "Samples/s", "vs today",
+                        "Steps timed"], t_rows)
+            + "\n\n### Latency, batch 1, 2 DDIM steps (medians)\n\n"
+            + md_table(["Implementation", "Model only (ms)", "vs today", "End to end (ms)", "vs today", "Calls"],
+                       l_rows)
+            + "\n\nEnd-to-end stages (medians, ms):\n\n"
+            + md_table(["Implementation", "back-project + crop", "FPS", "normalise", "sampling", "unnormalise"],
+                       s_rows))
+    data = {"training": t_data, "latency": l_data}
+    if not args.skip_eval:
+        e_table, e_data = bench_eval(device, 4 if quick else args.eval_episodes, args.task)
+        body += (f"\n\n### Evaluation: lerobot-eval's eval_policy, {4 if quick else args.eval_episodes} episodes of "
+                 f"{args.task} in one synchronous vector env, evaluation scenes from seed 1000, untrained tiny "
+                 "policy (every episode runs 200 steps), bf16 autocast\n\n"
+                 + md_table(e_table[0], e_table[1:]))
+        data["eval"] = e_data
+    write_results(args, "speed", "Issue 12 speed-ups against today's implementation", body, data, machine)
+
+
+if __name__ == "__main__":
+    main()
