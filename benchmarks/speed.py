@@ -12,8 +12,9 @@ Three parts, each interleaved over rounds so that load drift hits both alike:
    plus the new code with an approximate FPS (``fps_tree_height`` 4 instead of 7: other points, an option).
 3. **Evaluation**: lerobot-eval's own ``eval_policy`` on a synchronous vector env of 20 MetaWorld assembly-v3
    envs (evaluation scenes, seeds 1000-1019), an untrained tiny policy so that every episode runs its 200 steps,
-   under bf16 autocast as lerobot-eval runs a ``use_amp`` checkpoint; wall time with its stages (render,
-   points, policy, simulation). ``--skip-eval`` leaves it out (it needs MuJoCo rendering).
+   under bf16 autocast as lerobot-eval runs a ``use_amp`` checkpoint (and the new code in fp32, as
+   ``--policy.use_amp=false`` runs it); wall time with its stages (render, points, policy, simulation).
+   ``--skip-eval`` leaves it out (it needs MuJoCo rendering).
 
     python -m benchmarks.speed [--device cuda] [--quick] [--skip-eval]
 
@@ -121,20 +122,26 @@ def bench_training(device, batch_sizes, rounds: int, per_round: int, warmup: int
 class LatencyRunner:
     """One implementation's batch-1 calls: model only and end to end (depth -> actions), with stages."""
 
-    def __init__(self, name: str, policy, fused: bool, pipe, depth, stats, device):
+    def __init__(self, name: str, baseline: str, policy, fused: bool, pipe, depth, stats, device,
+                 amp: bool = False):
         from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
 
-        self.name, self.policy, self.fused, self.pipe, self.depth, self.device = name, policy.eval(), fused, \
-            pipe, depth, device
+        self.name, self.baseline, self.policy, self.fused, self.pipe, self.depth, self.device = \
+            name, baseline, policy.eval(), fused, pipe, depth, device
+        self.amp = amp
         self.pre, self.post = make_pocketdp3_pre_post_processors(policy.config, dataset_stats=stats)
         self.state = torch.from_numpy(np.linspace(-0.3, 0.6, 9).astype(np.float32))
         first = self.pre({OBS_POINTCLOUD: pipe(depth), OBS_STATE: self.state})
         self.prev = first
         self.model_batch = {k: torch.stack([first[k], first[k]], dim=1) for k in (OBS_POINTCLOUD, OBS_STATE)}
 
+    def autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp)
+
     def model_only(self) -> dict[str, float]:
         sw = Stopwatch(self.device)
-        self.policy.predict_action_chunk(self.model_batch)
+        with self.autocast():
+            self.policy.predict_action_chunk(self.model_batch)
         sw.lap("total", synchronize=True)
         return sw.stages
 
@@ -158,7 +165,8 @@ class LatencyRunner:
         batch = {k: torch.stack([self.prev[k], obs[k]], dim=1) for k in (OBS_POINTCLOUD, OBS_STATE)}
         self.prev = obs
         sw.lap("normalise", synchronize=True)
-        chunk = self.policy.predict_action_chunk(batch)
+        with self.autocast():
+            chunk = self.policy.predict_action_chunk(batch)
         sw.lap("sampling", synchronize=True)
         self.post(chunk).numpy()
         sw.lap("unnormalise")
@@ -175,12 +183,17 @@ def bench_latency(device, n_calls: int, n_warmup: int, rounds: int) -> tuple[lis
     runners = []
     for variant in ("tiny", "base"):
         old, new = _pair(variant, device)
-        runners.append(LatencyRunner(f"today, {variant}", old, False, pipe, depth, stats, device))
-        runners.append(LatencyRunner(f"new, {variant}", new, True, pipe, depth, stats, device))
+        base = f"today, {variant}"
+        runners.append(LatencyRunner(base, base, old, False, pipe, depth, stats, device))
+        runners.append(LatencyRunner(f"new, {variant}", base, new, True, pipe, depth, stats, device))
         if variant == "tiny":
-            approx = LatencyRunner(f"new, {variant}, FPS tree height 4 (other points)", copy.deepcopy(new), True,
-                                   replace(pipe, fps_tree_height=4), depth, stats, device)
-            runners.append(approx)
+            runners.append(LatencyRunner(f"new, {variant}, FPS tree height 4 (other points)", base,
+                                         copy.deepcopy(new), True, replace(pipe, fps_tree_height=4), depth, stats,
+                                         device))
+            amp = f"today, {variant}, bf16 autocast"  # as lerobot-eval runs a use_amp checkpoint
+            runners.append(LatencyRunner(amp, amp, copy.deepcopy(old), False, pipe, depth, stats, device, amp=True))
+            runners.append(LatencyRunner(f"new, {variant}, bf16 autocast", amp, copy.deepcopy(new), True, pipe,
+                                         depth, stats, device, amp=True))
     for r in runners:
         r.key = r.name
     model, e2e = measure(runners, ("model_only", "end_to_end"), n_calls, n_warmup, rounds)
@@ -189,8 +202,7 @@ def bench_latency(device, n_calls: int, n_warmup: int, rounds: int) -> tuple[lis
     rows, stage_rows, data = [], [], {}
     stage_names = ["back-project + crop", "FPS", "normalise", "sampling", "unnormalise"]
     for r in runners:
-        variant = "base" if "base" in r.name else "tiny"
-        base_m, base_e = med[f"today, {variant}"]
+        base_m, base_e = med[r.baseline]
         m, e = med[r.name]
         rows.append([r.name, fmt(1000 * m, 3), f"{m / base_m:.2f}x", fmt(1000 * e, 3), f"{e / base_e:.2f}x",
                      len(model[r.name]["total"])])
@@ -226,7 +238,7 @@ class StageClock:
         return fn
 
 
-def run_eval(policy, n_episodes: int, task: str, device, use_today_env: bool) -> dict:
+def run_eval(policy, n_episodes: int, task: str, device, use_today_env: bool, amp: bool = True) -> dict:
     import contextlib
 
     from lerobot.scripts.lerobot_eval import eval_policy
@@ -249,7 +261,7 @@ def run_eval(policy, n_episodes: int, task: str, device, use_today_env: bool) ->
         try:
             vec = cfg.create_envs(n_episodes, use_async_envs=False)[task][0]
             t0 = time.perf_counter()
-            with torch.no_grad(), torch.autocast(device_type=device.type):
+            with torch.no_grad(), torch.autocast(device_type=device.type, enabled=amp):
                 info = eval_policy(vec, policy, env_pre, env_post, pre, post, n_episodes=n_episodes,
                                    start_seed=1000)
             wall = time.perf_counter() - t0
@@ -270,7 +282,9 @@ def run_eval(policy, n_episodes: int, task: str, device, use_today_env: bool) ->
 def bench_eval(device, n_episodes: int, task: str) -> tuple[list, dict]:
     old, new = _pair("tiny", device)
     results = {"today": run_eval(old, n_episodes, task, device, True),
-               "new": run_eval(new, n_episodes, task, device, False)}
+               "new": run_eval(new, n_episodes, task, device, False),
+               "new, fp32 (--policy.use_amp=false)": run_eval(copy.deepcopy(new), n_episodes, task, device, False,
+                                                              amp=False)}
     stages = list(results["today"]["stages_s"])
     rows = []
     for name, r in results.items():

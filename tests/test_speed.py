@@ -59,7 +59,9 @@ def test_no_grad_pass_gives_the_dense_max_pool(n_points, batch_size):
         with torch.no_grad(), torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
             expected = torch.max(enc.point_mlp(points), dim=-2)
             values, indices = enc._max_pool_no_grad(points)
+            values_only, _ = enc._max_pool_no_grad(points, with_indices=False)  # inference: amax
         torch.testing.assert_close(values, expected.values, rtol=0, atol=0)
+        torch.testing.assert_close(values_only, expected.values, rtol=0, atol=0)
         # Where the maximum is positive the arg-max is the dense one; elsewhere the pooled value is 0 and
         # neither path sends that channel any gradient.
         positive = expected.values > 0

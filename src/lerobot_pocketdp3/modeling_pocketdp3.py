@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+import weakref
 from collections import deque
 
 import einops
@@ -58,27 +59,30 @@ class PointCloudEncoder(nn.Module):
     CPU_CHUNK_POINTS = 4096
 
     def forward(self, points: Tensor) -> Tensor:
-        if self.winners_backward and torch.is_grad_enabled():
-            return self.projection(self._max_pool_through_winners(points))
         if not torch.is_grad_enabled():
-            return self.projection(self._max_pool_no_grad(points)[0])
+            return self.projection(self._max_pool_no_grad(points, with_indices=False)[0])
+        if self.winners_backward:
+            return self.projection(self._max_pool_through_winners(points))
         # torch.max, as the official code: its backward sends each channel's gradient to one arg-max point
         # through the saved indices, about 1.2x faster per training step here than amax's tie-spreading
         # backward (benchmarks/encoder_speedups.py); ties only occur at ReLU's zeros, where both give 0.
         return self.projection(torch.max(self.point_mlp(points), dim=-2).values)  # (B, out_dim)
 
-    def _max_pool_no_grad(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        """Max-pooled features (B, C') and their arg-max points (B, C'), without autograd.
+    def _max_pool_no_grad(self, points: Tensor, with_indices: bool = True) -> tuple[Tensor, Tensor | None]:
+        """Max-pooled features (B, C') and, if asked, their arg-max points (B, C'), without autograd.
 
         The same values as `point_mlp` then `torch.max`: the ReLUs run in place, and the last one after the
         pooling (ReLU commutes with max; where a channel's maximum is <= 0 its pooled value is 0 either way).
-        On a CPU the clouds go through in chunks of about CPU_CHUNK_POINTS points, whose activations stay in
-        the cache (1.8x faster here for 64 x 2 clouds of 512 points; the same values).
+        Without indices the pooling is `amax` (10x faster than `torch.max` here, same values). On a CPU the
+        clouds go through in chunks of about CPU_CHUNK_POINTS points, whose activations stay in the cache
+        (1.8x faster here for 64 x 2 clouds of 512 points; the same values).
         """
         b, n = points.shape[:2]
         if points.device.type == "cpu" and b * n > self.CPU_CHUNK_POINTS:
-            pooled = [self._max_pool_no_grad(chunk) for chunk in points.split(max(1, self.CPU_CHUNK_POINTS // n))]
-            return torch.cat([v for v, _ in pooled]), torch.cat([i for _, i in pooled])
+            chunks = points.split(max(1, self.CPU_CHUNK_POINTS // n))
+            pooled = [self._max_pool_no_grad(chunk, with_indices) for chunk in chunks]
+            values = torch.cat([v for v, _ in pooled])
+            return values, torch.cat([i for _, i in pooled]) if with_indices else None
         layers = list(self.point_mlp)
         with torch.no_grad():
             x = points
@@ -86,6 +90,8 @@ class PointCloudEncoder(nn.Module):
                 x = layers[i + 1](layers[i](x))  # Linear, LayerNorm
                 if i + 3 < len(layers):
                     x = x.relu_()
+            if not with_indices:
+                return x.amax(dim=-2).relu_(), None  # (B, C')
             values, indices = torch.max(x, dim=-2)  # (B, C')
             return values.relu_(), indices
 
@@ -292,10 +298,18 @@ class DDIMStep:
         return self.sqrt_alpha_prev * x0 + self.sqrt_beta_prev * eps
 
 
+_DDIM_STEPS: weakref.WeakKeyDictionary[DDIMScheduler, dict[int, list[DDIMStep]]] = weakref.WeakKeyDictionary()
+
+
 def ddim_steps(scheduler: DDIMScheduler, num_inference_steps: int) -> list[DDIMStep]:
-    """The scheduler's inference timesteps (``set_timesteps``) as DDIMSteps, first to last."""
-    scheduler.set_timesteps(num_inference_steps)
-    return [DDIMStep(scheduler, t, num_inference_steps) for t in scheduler.timesteps.tolist()]
+    """The scheduler's inference timesteps (``set_timesteps``) as DDIMSteps, first to last; built once per
+    scheduler and step count."""
+    per_count = _DDIM_STEPS.setdefault(scheduler, {})
+    if num_inference_steps not in per_count:
+        scheduler.set_timesteps(num_inference_steps)
+        per_count[num_inference_steps] = [DDIMStep(scheduler, t, num_inference_steps)
+                                           for t in scheduler.timesteps.tolist()]
+    return per_count[num_inference_steps]
 
 
 class PocketDP3Model(nn.Module):
