@@ -7,7 +7,14 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 WANDB_MODE=disabled PYTHON
 export TASK="${TASK:-button-press-topdown-v3}"
 OUT="${OUT:-outputs/demo}"
 export DATA="$OUT/data/$TASK" RUN="$OUT/train" EVAL_OUT="$OUT/eval"
-export STEPS="${STEPS:-1500}" BATCH="${BATCH:-64}" EVAL_FREQ="${EVAL_FREQ:-750}"
+# Defaults per task, chosen for about 15 minutes in all on a 2-core CPU. assembly-v3 (hard): 1600 steps at batch
+# 128 and no evaluation during training (the final one below is the result); other tasks: 1500 steps at batch 64,
+# evaluated at 750 and 1500 too. Any of the three can be set.
+case "$TASK" in
+  assembly-v3) default_steps=1600 default_batch=128 default_eval_freq=0 ;;
+  *) default_steps=1500 default_batch=64 default_eval_freq=750 ;;
+esac
+export STEPS="${STEPS:-$default_steps}" BATCH="${BATCH:-$default_batch}" EVAL_FREQ="${EVAL_FREQ:-$default_eval_freq}"
 start=$(date +%s)
 
 # LeRobot prints a long torchcodec/FFmpeg warning at import on machines without FFmpeg; it is harmless here
@@ -18,7 +25,7 @@ mkdir -p "$OUT"
 echo "== 1/3 collect 10 expert demos of $TASK"
 examples/collect.sh 2>&1 | tee "$OUT/collect.log" | quiet
 t_collect=$(date +%s)
-echo "== 2/3 train PocketDP3-tiny for $STEPS steps (batch $BATCH, bf16 autocast), evaluating every $EVAL_FREQ steps"
+echo "== 2/3 train PocketDP3-tiny for $STEPS steps (batch $BATCH, bf16 autocast)$([ "$EVAL_FREQ" -gt 0 ] && echo ", evaluating every $EVAL_FREQ steps")"
 rm -rf "$RUN"
 examples/train.sh 2>&1 | tr '\r' '\n' | grep --line-buffered -E "ot_train.py.*(step:[0-9]+[0-9K]* |Eval policy|End of training)|Suite overall" \
   | sed -u -E "s/.*ot_train.py:[0-9]+ //; s/.*'pc_success': ([0-9]+)[0-9.]*, 'n_episodes': ([0-9]+).*/  success \1% of \2 episodes/" || true
