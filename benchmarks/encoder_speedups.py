@@ -5,7 +5,9 @@ applied to a copy of the same policy in this process only (src/ is untouched), c
 loss and the same gradients on the same batch and noise, then timed interleaved with the baseline
 (training step = forward + backward + AdamW step, batch 128, tiny, fp32 and bf16 autocast).
 
-Candidates (the baseline is the current code, which pools with ``torch.max`` since commit d441258):
+Candidates (the baseline is the current code: since issue 12 it backpropagates through the max-pool's winning
+points only, see ``benchmarks/speed.py``, which compares it with the code before; before that, since commit
+d441258, it pooled all points with ``torch.max``):
 - ``amax``: the earlier pooling, ``x.amax(dim=-2)``, kept for the record. Same forward; its backward
   builds a (B*T, N, 256) equality mask to spread the gradient over ties, where ``torch.max`` scatters it
   to the arg-max point through the saved indices (they differ only on exact ties of positive activations).
