@@ -78,8 +78,9 @@ class PointCloudEncoder(nn.Module):
         (1.8x faster here for 64 x 2 clouds of 512 points; the same values).
         """
         b, n = points.shape[:2]
-        if points.device.type == "cpu" and b * n > self.CPU_CHUNK_POINTS:
-            chunks = points.split(max(1, self.CPU_CHUNK_POINTS // n))
+        clouds_per_chunk = max(1, self.CPU_CHUNK_POINTS // n)
+        if points.device.type == "cpu" and b > clouds_per_chunk:
+            chunks = points.split(clouds_per_chunk)
             pooled = [self._max_pool_no_grad(chunk, with_indices) for chunk in chunks]
             values = torch.cat([v for v, _ in pooled])
             return values, torch.cat([i for _, i in pooled]) if with_indices else None
