@@ -72,7 +72,7 @@ def test_no_grad_pass_gives_the_dense_max_pool(n_points, batch_size):
 # weight gradients (relative 1e-5). bf16 autocast: the weight gradients are bf16 matrix products over other
 # rows, so they may differ by bf16 rounding; the bound (1e-4 of each tensor's norm; measured 4e-8) is 100x
 # below the gap between today's own bf16 and fp32 gradients (measured 9%), checked below.
-# (512, 8, 300): chunks of 300 points, so that the recomputed winners run in several chunks too.
+# (512, 8, 300): no-grad chunks of 300 points, smaller than a cloud.
 @pytest.mark.parametrize("n_points,batch_size,chunk_points", [(64, 4, None), (512, 8, None), (512, 8, 300)])
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_training_step_matches_today(n_points, batch_size, chunk_points, precision):

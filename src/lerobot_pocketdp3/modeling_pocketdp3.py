@@ -105,11 +105,7 @@ class PointCloudEncoder(nn.Module):
         is_winner[flat] = True
         winners = is_winner.nonzero().squeeze(1)  # (K,) sorted
         slot = torch.cumsum(is_winner, dim=0) - 1  # (B*N,): row of each winning point in `winners`
-        rows = points.reshape(b * n, c)[winners]  # (K, C)
-        if rows.device.type == "cpu":  # in cache-sized chunks here too (1.3x faster forward + backward)
-            features = torch.cat([self.point_mlp(chunk) for chunk in rows.split(self.CPU_CHUNK_POINTS)])
-        else:
-            features = self.point_mlp(rows)  # (K, C')
+        features = self.point_mlp(points.reshape(b * n, c)[winners])  # (K, C')
         return torch.gather(features, 0, slot[flat].view(b, -1))  # (B, C')
 
 
