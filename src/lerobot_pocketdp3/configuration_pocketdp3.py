@@ -48,6 +48,10 @@ class PocketDP3Config(PreTrainedConfig):
         pointnet_hidden_dims: Widths of the per-point MLP of the point-cloud encoder.
         encoder_output_dim: Output size of the point-cloud encoder after max-pooling and projection.
         state_mlp_dims: Widths of the state MLP; the last one is its output size.
+        pointnet_winners_backward: Training speed-up of the point-cloud encoder, the same loss and gradients
+            to float rounding: the per-point MLP runs over all points without autograd, then with autograd
+            over only the points that win some channel of the max-pool (the only ones max-pooling sends
+            gradient to). False runs autograd over all points (the official code's way).
         denoiser: "mixer" (the Diffusion Mixer, PocketDP3 itself), or one of the paper's ablation denoisers at the
             same parameter budget: "mlp" (Vanilla-MLP: channel MLPs with FiLM, no residuals, no temporal mixing)
             or "unet" (Vanilla-UNet: DP3's conditional 1-D U-Net with narrower channels). See
@@ -132,6 +136,7 @@ class PocketDP3Config(PreTrainedConfig):
     pointnet_hidden_dims: tuple[int, ...] = (64, 128, 256)
     encoder_output_dim: int = 64
     state_mlp_dims: tuple[int, ...] = (64, 64)
+    pointnet_winners_backward: bool = True
 
     # Denoiser: the Diffusion Mixer, or an ablation baseline.
     denoiser: Literal["mixer", "mlp", "unet"] = "mixer"
