@@ -63,8 +63,13 @@ def main() -> None:
                               final.n_episodes)
     collection = json.loads((data / "meta" / "pocketdp3_collection.json").read_text())
     demo_seeds = collection["episode_seeds"]
-    demo_scenes = (f"{len(demo_seeds)} {collection.get('scene_stream', 'unknown')}-stream scenes, seeds "
-                   f"{min(demo_seeds)}-{max(demo_seeds)}")
+    streamed = "scene_stream" in collection
+    first, last = min(demo_seeds), max(demo_seeds)
+    if streamed:
+        demo_scenes = f"{len(demo_seeds)} {collection['scene_stream']}-stream scenes, seeds {first}-{last}"
+    else:
+        demo_scenes = (f"{len(demo_seeds)} scenes collected before the scene streams (simulator seeds {first}-{last},"
+                       " which evaluation scenes can meet: collect again, OVERWRITE=1)")
     policy = PocketDP3Policy.from_pretrained(ckpt)
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     dataset = LeRobotDataset(f"local/mw-{args.task}", root=data)
@@ -97,7 +102,7 @@ def main() -> None:
     print()
     print("=" * 72)
     print(f"PocketDP3-tiny on MetaWorld {args.task}  ({len(demo_seeds)} demos, CPU)")
-    kept_apart = uses_scene_streams(final_scenes.env_type)
+    kept_apart = streamed and uses_scene_streams(final_scenes.env_type)
     print(f"  demos: {demo_scenes}" + ("; no evaluation below can start from one of them" if kept_apart else ""))
     print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes "
           f"({describe_scenes(final_scenes)})")
