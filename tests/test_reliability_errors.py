@@ -82,6 +82,7 @@ def test_unknown_env_task_lists_the_known_ones():
         MetaWorldPointCloudEnvConfig(task="assembly-v2")
 
 
+@pytest.mark.slow  # renders a MetaWorld scene
 def test_dataset_with_another_action_dimension_than_the_env(tmp_path):
     # A policy trained on 3-d actions: its checkpoint refuses an env config's 4-d actions (lerobot-eval) ...
     PocketDP3Policy(make_config(action_dim=3)).save_pretrained(tmp_path / "ckpt3")
