@@ -10,7 +10,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from conftest import make_batch, make_config
 from lerobot_pocketdp3.envs import MetaWorldPointCloudEnv, MetaWorldPointCloudEnvConfig
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
-from synthetic import synthetic_features, write_synthetic_dataset
+from synthetic import synthetic_features
 
 
 def test_dataset_without_a_point_cloud_says_how_to_make_one(tmp_path):
@@ -100,9 +100,8 @@ def test_dataset_with_another_action_dimension_than_the_env(tmp_path):
         env.close()
 
 
-def test_a_real_dataset_with_nan_is_caught_on_the_first_batch(tmp_path):
+def test_nan_in_a_training_batch_is_caught_on_the_first_batch():
     """The NaN check still runs on the first training batches (not on every step: see test_reliability_sync)."""
-    write_synthetic_dataset(tmp_path / "d", n_episodes=1)
     policy = PocketDP3Policy(make_config())
     batch = make_batch(policy.config)
     batch["action"][0, 0, 0] = float("inf")
