@@ -10,7 +10,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from conftest import make_batch, make_config
 from lerobot_pocketdp3.envs import MetaWorldPointCloudEnv, MetaWorldPointCloudEnvConfig
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
-from synthetic import synthetic_features, write_synthetic_dataset
+from synthetic import synthetic_features
 
 
 def test_dataset_without_a_point_cloud_says_how_to_make_one(tmp_path):
@@ -82,6 +82,7 @@ def test_unknown_env_task_lists_the_known_ones():
         MetaWorldPointCloudEnvConfig(task="assembly-v2")
 
 
+@pytest.mark.slow  # renders a MetaWorld scene
 def test_dataset_with_another_action_dimension_than_the_env(tmp_path):
     # A policy trained on 3-d actions: its checkpoint refuses an env config's 4-d actions (lerobot-eval) ...
     PocketDP3Policy(make_config(action_dim=3)).save_pretrained(tmp_path / "ckpt3")
@@ -99,9 +100,8 @@ def test_dataset_with_another_action_dimension_than_the_env(tmp_path):
         env.close()
 
 
-def test_a_real_dataset_with_nan_is_caught_on_the_first_batch(tmp_path):
+def test_nan_in_a_training_batch_is_caught_on_the_first_batch():
     """The NaN check still runs on the first training batches (not on every step: see test_reliability_sync)."""
-    write_synthetic_dataset(tmp_path / "d", n_episodes=1)
     policy = PocketDP3Policy(make_config())
     batch = make_batch(policy.config)
     batch["action"][0, 0, 0] = float("inf")
