@@ -12,6 +12,8 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
 S=(-m benchmarks.success --batch-size 64 --budget minutes:3 --max-minutes 3 --episodes 20 --seeds 0)
 TASKS=adroit-door,adroit-hammer,adroit-pen
-"$PY" "${S[@]}" --tasks "$TASKS" --policies tiny,base --tag partial_adroit
-"$PY" "${S[@]}" --tasks adroit-door --policies diffusion-small --tag partial_adroit
+# DEADLINE=HH:MM (UTC) stops the training calls in time for the table (finished runs are kept and tabled).
+left() { if [ -n "${DEADLINE:-}" ]; then echo $(( $(date -u -d "$DEADLINE" +%s) - $(date -u +%s) )); else echo 86400; fi; }
+[ "$(left)" -gt 300 ] && timeout "$(left)" "$PY" "${S[@]}" --tasks "$TASKS" --policies tiny,base --tag partial_adroit || true
+[ "$(left)" -gt 480 ] && timeout "$(left)" "$PY" "${S[@]}" --tasks adroit-door --policies diffusion-small --tag partial_adroit || true
 "$PY" "${S[@]}" --tasks "$TASKS" --policies tiny,base,diffusion-small --report-only --tag cpu_adroit
