@@ -350,7 +350,9 @@ def collect(config: CollectConfig) -> CollectResult:
                         raise CollectionError(
                             f"the expert for {task} failed {len(failed)} episodes "
                             f"(seeds {failed}; needs success on >= {config.min_success_steps} of "
-                            f"{config.max_steps} steps) and kept only {len(kept)} of {config.episodes}; "
+                            f"{config.max_steps * suite.success_steps_per_step} "
+                            f"{'simulator ' if suite.success_steps_per_step > 1 else ''}steps) "
+                            f"and kept only {len(kept)} of {config.episodes}; "
                             "raise --max-retries or --max-steps, or pick another task"
                         )
                 bar.set_postfix(rejected=len(failed))
