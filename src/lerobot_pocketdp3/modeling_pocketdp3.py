@@ -215,6 +215,7 @@ class DiffusionMixer(nn.Module):
             [MixerBlock(config.horizon, d, config.mlp_ratio) for _ in range(config.num_blocks)]
         )
         self.output_proj = nn.Linear(d, action_dim)
+        self._embeddings: dict[tuple, Tensor] = {}  # inference: sinusoidal embeddings of fixed timesteps
 
     def condition(self, timesteps: Tensor, global_cond: Tensor) -> Tensor:
         """(B,), (B, G) -> (B, D): embedded timestep plus projected observation condition."""
@@ -228,13 +229,18 @@ class DiffusionMixer(nn.Module):
             x = block(x, c)
         return self.output_proj(x)
 
-    def modulations(self, timesteps: Tensor, global_cond: Tensor) -> list[Tensor]:
-        """Inference: the blocks' modulations for S fixed timesteps at once, (S,), (B, G) -> K x (S, B, 1, 3D).
+    def modulations(self, timesteps: tuple[int, ...], global_cond: Tensor) -> list[Tensor]:
+        """Inference: the blocks' modulations for S fixed timesteps at once, S ints, (B, G) -> K x (S, B, 1, 3D).
 
         The condition depends on the timestep and the observation only, so a whole DDIM run needs one
-        timestep MLP, one condition projection and one modulation MLP per block, batched over the steps.
+        timestep MLP, one condition projection and one modulation MLP per block, batched over the steps. The
+        timesteps' sinusoidal embeddings (constants) are computed once per device.
         """
-        t = self.timestep_proj(self.timestep_mlp(sinusoidal_embedding(timesteps, self.timestep_embed_dim)))
+        key = (timesteps, global_cond.device)
+        if key not in self._embeddings:
+            t = torch.tensor(timesteps, device=global_cond.device)
+            self._embeddings[key] = sinusoidal_embedding(t, self.timestep_embed_dim)  # (S, E)
+        t = self.timestep_proj(self.timestep_mlp(self._embeddings[key]))
         c = t[:, None] + self.cond_proj(global_cond)[None]  # (S, B, D)
         return [block.modulation(c).unsqueeze(2) for block in self.blocks]
 
@@ -358,8 +364,7 @@ class PocketDP3Model(nn.Module):
                                  f"{tuple(noise.shape)}")
             x = noise.to(device=cond.device, dtype=cond.dtype)
         steps = ddim_steps(scheduler, num_inference_steps)
-        timesteps = torch.tensor([step.timestep for step in steps], device=cond.device)  # (S,)
-        modulations = self.mixer.modulations(timesteps, cond)  # K x (S, B, 1, 3D)
+        modulations = self.mixer.modulations(tuple(step.timestep for step in steps), cond)  # K x (S, B, 1, 3D)
         for i, step in enumerate(steps):
             pred = self.mixer.denoise(x, [m[i] for m in modulations])
             x = step(pred, x)
