@@ -57,6 +57,7 @@ class PointCloudEncoder(nn.Module):
         self.winners_backward = winners_backward
 
     CPU_CHUNK_POINTS = 4096
+    WINNER_BUCKET = 1024
 
     def forward(self, points: Tensor) -> Tensor:
         if not torch.is_grad_enabled():
@@ -104,6 +105,10 @@ class PointCloudEncoder(nn.Module):
         is_winner = torch.zeros(b * n, dtype=torch.bool, device=points.device)
         is_winner[flat] = True
         winners = is_winner.nonzero().squeeze(1)  # (K,) sorted
+        # K changes every step; rounded up to a multiple of WINNER_BUCKET (with copies of the first winner, which
+        # are never pooled and so get no gradient) the matrix shapes repeat, and the CPU matmul library's
+        # per-shape caches stop growing (they grew by about 4 MB a step here).
+        winners = torch.cat([winners, winners[:1].expand(-winners.numel() % self.WINNER_BUCKET)])  # (K',)
         slot = torch.cumsum(is_winner, dim=0) - 1  # (B*N,): row of each winning point in `winners`
         features = self.point_mlp(points.reshape(b * n, c)[winners])  # (K, C')
         return torch.gather(features, 0, slot[flat].view(b, -1))  # (B, C')
