@@ -70,8 +70,10 @@ def test_no_grad_pass_gives_the_dense_max_pool(n_points, batch_size):
 
 # Tolerances. fp32: the loss is the same number and the gradients differ only by the summation order of the
 # weight gradients (relative 1e-5). bf16 autocast: the weight gradients are bf16 matrix products over other
-# rows, so they may differ by bf16 rounding; the bound (1e-4 of each tensor's norm; measured 4e-8) is 100x
-# below the gap between today's own bf16 and fp32 gradients (measured 9%), checked below.
+# rows (the winners, padded to fixed shapes), so they differ from today's bf16 ones by bf16 rounding (measured
+# 0.7-3% of a tensor's norm at the integration of 2026-12-15), while today's own bf16 gradients are about 9% from
+# fp32. The check is therefore against the exact (fp32) gradients: per tensor, the new bf16 gradient must be as
+# close to them as today's bf16 gradient, within 10% (measured: at most 3.3% farther); a wrong gradient is ~100% off.
 # (512, 8, 300): no-grad chunks of 300 points, smaller than a cloud.
 @pytest.mark.parametrize("n_points,batch_size,chunk_points", [(64, 4, None), (512, 8, None), (512, 8, 300)])
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
@@ -85,16 +87,18 @@ def test_training_step_matches_today(n_points, batch_size, chunk_points, precisi
     loss_old, grads_old = _loss_and_grads(old, batch, dtype)
     torch.testing.assert_close(loss_new, loss_old, rtol=1e-6, atol=0)
     assert grads_new.keys() == grads_old.keys()
-    for name, g_old in grads_old.items():
-        err = (grads_new[name] - g_old).norm() / g_old.norm().clamp_min(1e-12)
-        if precision == "fp32":
+    if precision == "fp32":
+        for name, g_old in grads_old.items():
             torch.testing.assert_close(grads_new[name], g_old, rtol=1e-5, atol=1e-7, msg=name)
-        else:
-            assert err < 1e-4, (name, err.item())
-    if precision == "bf16":
-        _, grads_fp32 = _loss_and_grads(old, batch, None)
-        gap = max(((grads_old[n] - g).norm() / g.norm()).item() for n, g in grads_fp32.items())
-        assert gap > 100 * 1e-4, gap  # today's bf16 gradients are themselves this far from fp32
+        return
+    _, grads_fp32 = _loss_and_grads(old, batch, None)
+    for name, exact in grads_fp32.items():
+        scale = exact.norm().clamp_min(1e-12)
+        dist_new = ((grads_new[name] - exact).norm() / scale).item()
+        dist_old = ((grads_old[name] - exact).norm() / scale).item()
+        assert dist_new <= 1.1 * dist_old + 1e-6, (name, dist_new, dist_old)
+    gap = max(((grads_old[n] - g).norm() / g.norm()).item() for n, g in grads_fp32.items())
+    assert gap > 1e-2, gap  # today's bf16 gradients are themselves this far from fp32
 
 
 def test_dense_path_is_still_there_and_agrees():
