@@ -112,6 +112,25 @@ def test_dense_path_is_still_there_and_agrees():
         torch.testing.assert_close(grads_fast[name], g, rtol=1e-5, atol=1e-7, msg=name)
 
 
+@pytest.mark.parametrize("n_points,batch_size", [(64, 4), (512, 8)])
+def test_sync_free_per_channel_winners_give_the_dense_gradients(monkeypatch, n_points, batch_size):
+    """The GPU path (one recomputed row per channel, no `nonzero`): today's loss and gradients, and no nonzero."""
+    new, old = _policies(n_points=n_points)
+    enc = new.model.obs_encoder.pointcloud
+    monkeypatch.setattr(enc, "per_channel_winners", True)
+    batch = make_batch(new.config, batch_size)
+    calls = []
+    real_nonzero = torch.Tensor.nonzero
+    monkeypatch.setattr(torch.Tensor, "nonzero", lambda self, *a, **k: calls.append(1) or real_nonzero(self, *a, **k))
+    loss_new, grads_new = _loss_and_grads(new, batch, None)
+    assert calls == []  # nothing that needs the device's answer on the host
+    monkeypatch.setattr(torch.Tensor, "nonzero", real_nonzero)
+    loss_old, grads_old = _loss_and_grads(old, batch, None)
+    torch.testing.assert_close(loss_new, loss_old, rtol=1e-6, atol=0)
+    for name, g in grads_old.items():
+        torch.testing.assert_close(grads_new[name], g, rtol=1e-5, atol=1e-7, msg=name)
+
+
 @pytest.mark.parametrize("prediction_type", ["sample", "epsilon"])
 @pytest.mark.parametrize("clip_sample", [True, False])
 @pytest.mark.parametrize("steps", [1, 2, 10])

@@ -51,7 +51,9 @@ class PocketDP3Config(PreTrainedConfig):
         pointnet_winners_backward: Training speed-up of the point-cloud encoder, the same loss and gradients
             to float rounding: the per-point MLP runs over all points without autograd, then with autograd
             over only the points that win some channel of the max-pool (the only ones max-pooling sends
-            gradient to). False runs autograd over all points (the official code's way).
+            gradient to). False runs autograd over all points (the official code's way). On a CPU the unique
+            winners are recomputed (finding them takes a `nonzero`); on other devices, which that would stall
+            with a device-to-host sync, one row per channel is recomputed instead (fixed shapes, no sync).
         denoiser: "mixer" (the Diffusion Mixer, PocketDP3 itself), or one of the paper's ablation denoisers at the
             same parameter budget: "mlp" (Vanilla-MLP: channel MLPs with FiLM, no residuals, no temporal mixing)
             or "unet" (Vanilla-UNet: DP3's conditional 1-D U-Net with narrower channels). See

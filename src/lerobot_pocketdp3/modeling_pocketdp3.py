@@ -58,6 +58,8 @@ class PointCloudEncoder(nn.Module):
 
     CPU_CHUNK_POINTS = 4096
     WINNER_BUCKET = 1024
+    per_channel_winners = False
+    """Use the sync-free per-channel recomputation on a CPU too (it is always used on other devices)."""
 
     def forward(self, points: Tensor) -> Tensor:
         if not torch.is_grad_enabled():
@@ -101,6 +103,8 @@ class PointCloudEncoder(nn.Module):
         """(B, N, C) -> max-pooled features (B, C'), with autograd through the winning points only."""
         b, n, c = points.shape
         _, indices = self._max_pool_no_grad(points)  # (B, C')
+        if points.device.type != "cpu" or self.per_channel_winners:
+            return self._pool_per_channel_winners(points, indices)
         flat = (indices + n * torch.arange(b, device=points.device)[:, None]).reshape(-1)  # (B*C',) into B*N
         is_winner = torch.zeros(b * n, dtype=torch.bool, device=points.device)
         is_winner[flat] = True
@@ -112,6 +116,18 @@ class PointCloudEncoder(nn.Module):
         slot = torch.cumsum(is_winner, dim=0) - 1  # (B*N,): row of each winning point in `winners`
         features = self.point_mlp(points.reshape(b * n, c)[winners])  # (K, C')
         return torch.gather(features, 0, slot[flat].view(b, -1))  # (B, C')
+
+    def _pool_per_channel_winners(self, points: Tensor, indices: Tensor) -> Tensor:
+        """The winners' recomputation without a host sync (the GPU path): one row per channel, (B, C') rows.
+
+        Each channel's arg-max point is recomputed once for that channel (a point winning several channels is
+        recomputed once per channel) and its own channel is kept: fixed shapes, no `nonzero`, so nothing waits
+        for the device; the backward covers C' rows per cloud instead of the unique winners.
+        """
+        b, _, c = points.shape
+        rows = torch.gather(points, 1, indices.unsqueeze(-1).expand(b, indices.shape[1], c))  # (B, C', C)
+        features = self.point_mlp(rows)  # (B, C', C')
+        return torch.diagonal(features, dim1=1, dim2=2)  # (B, C'): channel j of the row of channel j's winner
 
 
 class StateEncoder(nn.Module):
