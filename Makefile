@@ -28,6 +28,8 @@ bench: venv
 	$(BIN)/python -m benchmarks.latency --device $(DEVICE)
 	$(BIN)/python -m benchmarks.train_throughput --device $(DEVICE)
 	$(BIN)/python -m benchmarks.dataloading --device $(DEVICE)
+	$(BIN)/python -m benchmarks.speed --device $(DEVICE)
+	$(BIN)/python -m benchmarks.depth_latency --device $(DEVICE)
 
 # Success side by side as run on the CPU (hours; resumable, reuses finished runs in outputs/bench_success).
 bench-success: venv
