@@ -50,6 +50,7 @@ from lerobot_pocketdp3.envs.metaworld import (  # noqa: E402
     _rendering_error,
 )
 from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, scene_seed  # noqa: E402
+from lerobot_pocketdp3.envs.vector import make_vector_envs  # noqa: E402
 from lerobot_pocketdp3.pointcloud import (  # noqa: E402
     DEFAULT_MIN_POINTS,
     CameraIntrinsics,
@@ -458,17 +459,8 @@ class AdroitPointCloudEnvConfig(EnvConfig):
         if n_envs < 1:
             raise ValueError(f"n_envs must be at least 1, got {n_envs}")
         factory_kwargs = tuple(sorted(self.gym_kwargs.items()))
-        out: dict[str, dict[int, gym.vector.VectorEnv]] = {}
-        for task in self.tasks:
-            fns = [AdroitPointCloudEnvFactory(task, factory_kwargs) for _ in range(n_envs)]
-            if use_async_envs and n_envs > 1:
-                vec = gym.vector.AsyncVectorEnv(
-                    fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
-                )
-            else:
-                vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-            out[task] = {0: vec}
-        return out
+        return make_vector_envs(lambda task: AdroitPointCloudEnvFactory(task, factory_kwargs), self.tasks, n_envs,
+                                use_async_envs)
 
     def get_env_processors(self):
         """Identity: the observations already have the shapes and dtypes the policy expects."""

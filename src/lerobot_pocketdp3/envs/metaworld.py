@@ -45,6 +45,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task  # noqa: E402
 from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, scene_seed, simulator_seed  # noqa: E402
+from lerobot_pocketdp3.envs.vector import make_vector_envs  # noqa: E402
 from lerobot_pocketdp3.pointcloud import (  # noqa: E402
     DEFAULT_MIN_POINTS,
     CameraIntrinsics,
@@ -473,17 +474,8 @@ class MetaWorldPointCloudEnvConfig(EnvConfig):
             raise ValueError(f"n_envs must be at least 1, got {n_envs}")
         require_metaworld()
         factory_kwargs = tuple(sorted(self.gym_kwargs.items()))
-        out: dict[str, dict[int, gym.vector.VectorEnv]] = {}
-        for task in self.tasks:
-            fns = [MetaWorldPointCloudEnvFactory(task, factory_kwargs) for _ in range(n_envs)]
-            if use_async_envs and n_envs > 1:
-                vec = gym.vector.AsyncVectorEnv(
-                    fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
-                )
-            else:
-                vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-            out[task] = {0: vec}
-        return out
+        return make_vector_envs(lambda task: MetaWorldPointCloudEnvFactory(task, factory_kwargs), self.tasks, n_envs,
+                                use_async_envs)
 
     def get_env_processors(self):
         """Identity (with ``use_depth``: ``observation.depth`` renamed to ``depth_key``, the policy's depth input)."""
