@@ -252,7 +252,8 @@ def _world_points_in_box(depth: NDArray, intrinsics: CameraIntrinsics, pose: Cam
     d = d.astype(np.float32, copy=False)
     rot = pose.rotation_array.astype(np.float32)
     pos = pose.position_array.astype(np.float32)
-    world = (rays * d[..., None]).reshape(-1, 3) @ rot.T + pos  # (H*W, 3)
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf pixels are transformed too, then masked out
+        world = (rays * d[..., None]).reshape(-1, 3) @ rot.T + pos  # (H*W, 3)
     x, y, z = world[:, 0], world[:, 1], world[:, 2]
     (lx, ly, lz), (hx, hy, hz) = np.float32(box.low), np.float32(box.high)
     keep = (x >= lx) & (x <= hx) & (y >= ly) & (y <= hy) & (z >= lz) & (z <= hz)
