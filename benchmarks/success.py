@@ -23,6 +23,7 @@ Policies (`--policies`):
   diffusion           LeRobot DiffusionPolicy, its defaults (ResNet-18 from scratch, down_dims 512/1024/2048),
                       MetaWorld horizon 16 / 2 obs / 8 actions, evaluated with 10 DDIM steps
   diffusion-small     the same with down_dims 64/128/256 (a clearly labelled smaller configuration for CPUs)
+  base-mlp, base-unet PocketDP3-base with the paper's ablation denoisers (`--policy.denoiser=mlp|unet`)
 """
 
 from __future__ import annotations
@@ -53,11 +54,16 @@ POLICY_ARGS: dict[str, list[str]] = {
     ],
 }
 POLICY_ARGS["diffusion-small"] = [*POLICY_ARGS["diffusion"], "--policy.down_dims=[64,128,256]"]
+# The paper's denoiser ablation: PocketDP3-base's encoder and training with another denoiser of its size.
+POLICY_ARGS["base-mlp"] = [*POLICY_ARGS["base"], "--policy.denoiser=mlp"]
+POLICY_ARGS["base-unet"] = [*POLICY_ARGS["base"], "--policy.denoiser=unet"]
 LABELS = {
     "tiny": "PocketDP3-tiny (2 DDIM steps)",
     "base": "PocketDP3-base (2 DDIM steps)",
     "diffusion": "LeRobot DiffusionPolicy, defaults (10 DDIM steps)",
     "diffusion-small": "LeRobot DiffusionPolicy, SMALLER: down_dims 64/128/256 (10 DDIM steps)",
+    "base-mlp": "Vanilla-MLP denoiser, base encoder (2 DDIM steps)",
+    "base-unet": "Vanilla-UNet denoiser, base encoder (2 DDIM steps)",
 }
 CALIBRATION_STEPS = 50  # logged every 10: four windows after the warm-up one
 _STEP_LINE = re.compile(r"step:(\d+) .*updt_s:([0-9.]+) data_s:([0-9.]+)")
@@ -175,6 +181,10 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 1000...)")
     p.add_argument("--eval-freq", type=int, default=0, help="also evaluate during training (for SR5)")
+    p.add_argument("--success-from-training", action="store_true",
+                   help="with --eval-freq dividing the steps: take the success of the final weights from "
+                        "lerobot-train's own last evaluation (fresh evaluation-stream scenes from --seed) instead "
+                        "of a separate lerobot-eval on seeds 1000.. (saves one evaluation per run)")
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_success")
     p.add_argument("--report-only", action="store_true",
                    help="train nothing: table the runs already in --work, the missing ones as 'not run'")
@@ -208,9 +218,15 @@ def main() -> None:
             params = int(_PARAMS.search((calib / "train.log").read_text()).group(1))
             for budget in budgets:
                 steps, asked = _steps_for(budget, sps, args.max_minutes)
+                from_training = args.success_from_training and args.eval_freq and steps % args.eval_freq == 0
+                if args.success_from_training and not from_training and not args.report_only:
+                    p.error(f"--success-from-training needs --eval-freq to divide the steps, got "
+                            f"{args.eval_freq=} and {steps} steps")
                 for seed in seeds:
                     # Runs are keyed by what was trained (steps, batch, seed, data): budgets that come to it share one.
-                    name = f"steps{steps}{on}_bs{args.batch_size}_seed{seed}{suffix}"
+                    # (a run that evaluated during training, for SR5, is another run than one that did not)
+                    ev = f"_ev{args.eval_freq}x{args.episodes}" if args.eval_freq else ""
+                    name = f"steps{steps}{on}_bs{args.batch_size}_seed{seed}{ev}{suffix}"
                     run = args.work / "runs" / task / policy / name
                     done = run / "record.json"
                     if not done.exists() and args.report_only:
@@ -226,14 +242,26 @@ def main() -> None:
                         train_min = (time.time() - t0) / 60
                         ckpt = run / "train" / "checkpoints" / "last" / "pretrained_model"
                         t1 = time.time()
-                        overall = evaluate(ckpt, task, args.episodes, 1000, run / "eval", run / "eval.log",
-                                           pixels=policy.startswith("diffusion"), device=args.device)
+                        if from_training:
+                            from lerobot_pocketdp3.metrics import parse_train_log
+
+                            last = parse_train_log(run / "train.log")[-1]
+                            if last.step != steps:
+                                raise RuntimeError(f"the last evaluation in {run / 'train.log'} is at step "
+                                                   f"{last.step}, not at the final step {steps}")
+                            overall = {"pc_success": last.success, "n_episodes": last.n_episodes}
+                        else:
+                            overall = evaluate(ckpt, task, args.episodes, 1000, run / "eval", run / "eval.log",
+                                               pixels=policy.startswith("diffusion"), device=args.device)
                         run_record = {"task": task, "policy": policy, "label": LABELS[policy],
                                       "dataset": "with RGB" if images else "same episodes, no RGB column",
                                       "seed": seed, "steps": steps, "seconds_per_step": sps, "params": params,
                                       "batch_size": args.batch_size, "train_minutes": train_min,
                                       "eval_minutes": (time.time() - t1) / 60, "success": overall["pc_success"],
-                                      "n_episodes": overall["n_episodes"]}
+                                      "n_episodes": overall["n_episodes"],
+                                      "final_eval": ("lerobot-train's last evaluation, seeds "
+                                                     f"{seed}-{seed + args.episodes - 1}") if from_training
+                                      else f"lerobot-eval, seeds 1000-{999 + overall['n_episodes']}"}
                         if args.eval_freq:
                             from lerobot_pocketdp3.metrics import parse_train_log, sr5
 
