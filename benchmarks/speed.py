@@ -173,6 +173,13 @@ class LatencyRunner:
         return sw.stages
 
 
+def _compiled(policy):
+    """A copy of `policy` with `inference_backend="compile"` (compiled at its first, warm-up, call)."""
+    twin = copy.deepcopy(policy)
+    twin.config.inference_backend = "compile"
+    return twin
+
+
 def bench_latency(device, n_calls: int, n_warmup: int, rounds: int) -> tuple[list, list, dict]:
     from dataclasses import replace
 
@@ -186,9 +193,14 @@ def bench_latency(device, n_calls: int, n_warmup: int, rounds: int) -> tuple[lis
         base = f"today, {variant}"
         runners.append(LatencyRunner(base, base, old, False, pipe, depth, stats, device))
         runners.append(LatencyRunner(f"new, {variant}", base, new, True, pipe, depth, stats, device))
+        runners.append(LatencyRunner(f"new, {variant}, compiled (--policy.inference_backend=compile)", base,
+                                     _compiled(new), True, pipe, depth, stats, device))
         if variant == "tiny":
             runners.append(LatencyRunner(f"new, {variant}, FPS tree height 4 (other points)", base,
                                          copy.deepcopy(new), True, replace(pipe, fps_tree_height=4), depth, stats,
+                                         device))
+            runners.append(LatencyRunner(f"new, {variant}, compiled, FPS tree height 4 (other points)", base,
+                                         _compiled(new), True, replace(pipe, fps_tree_height=4), depth, stats,
                                          device))
             amp = f"today, {variant}, bf16 autocast"  # as lerobot-eval runs a use_amp checkpoint
             runners.append(LatencyRunner(amp, amp, copy.deepcopy(old), False, pipe, depth, stats, device, amp=True))
@@ -296,6 +308,7 @@ def bench_eval(device, n_episodes: int, task: str) -> tuple[list, dict]:
 def main() -> None:
     parser = base_parser(__doc__.splitlines()[0])
     parser.add_argument("--skip-eval", action="store_true", help="leave out the MetaWorld evaluation part")
+    parser.add_argument("--skip-train", action="store_true", help="leave out the training part")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--task", default="assembly-v3")
     args = parser.parse_args()
@@ -303,20 +316,21 @@ def main() -> None:
     machine = machine_info(device)
     quick = args.quick
 
-    t_rows, t_data = bench_training(device, (64, 128), rounds=2 if quick else 4, per_round=1 if quick else 3,
-                                    warmup=1 if quick else 2)
-    l_rows, s_rows, l_data = bench_latency(device, n_calls=20 if quick else 200, n_warmup=3 if quick else 20,
-                                           rounds=2 if quick else 5)
-    body = ("### Training (bf16 autocast, PocketDP3-tiny, synthetic batches)\n\n"
-            + md_table(["Implementation", "Batch", "Precision", "Step median (ms)", "Samples/s", "vs today",
-                        "Steps timed"], t_rows)
-            + "\n\n### Latency, batch 1, 2 DDIM steps (medians)\n\n"
+    body, data = "", {}
+    if not args.skip_train:
+        t_rows, data["training"] = bench_training(device, (64, 128), rounds=2 if quick else 4,
+                                                  per_round=1 if quick else 3, warmup=1 if quick else 2)
+        body = ("### Training (bf16 autocast, PocketDP3-tiny, synthetic batches)\n\n"
+                + md_table(["Implementation", "Batch", "Precision", "Step median (ms)", "Samples/s", "vs today",
+                            "Steps timed"], t_rows) + "\n\n")
+    l_rows, s_rows, data["latency"] = bench_latency(device, n_calls=20 if quick else 200,
+                                                    n_warmup=3 if quick else 20, rounds=2 if quick else 5)
+    body += ("### Latency, batch 1, 2 DDIM steps (medians)\n\n"
             + md_table(["Implementation", "Model only (ms)", "vs today", "End to end (ms)", "vs today", "Calls"],
                        l_rows)
             + "\n\nEnd-to-end stages (medians, ms):\n\n"
             + md_table(["Implementation", "back-project + crop", "FPS", "normalise", "sampling", "unnormalise"],
                        s_rows))
-    data = {"training": t_data, "latency": l_data}
     if not args.skip_eval:
         e_table, e_data = bench_eval(device, 4 if quick else args.eval_episodes, args.task)
         body += (f"\n\n### Evaluation: lerobot-eval's eval_policy, {4 if quick else args.eval_episodes} episodes of "

@@ -71,6 +71,11 @@ class PocketDP3Config(PreTrainedConfig):
         timestep_embed_dim: Size of the sinusoidal diffusion-timestep embedding.
         num_train_timesteps: Number of diffusion steps of the forward process.
         num_inference_steps: Number of DDIM steps at inference; can be changed on a trained policy.
+        inference_backend: "eager" (default) runs inference op by op. "compile" runs the observation-to-actions
+            path (encoder, condition, DDIM steps) as one torch.compile (Inductor) program, compiled on the first
+            call for each batch shape (about a minute on a 2-core CPU; a C++ compiler on a CPU, Triton on a GPU),
+            then faster per call (benchmarks/speed.py, README "Speed"). The same noise gives the same actions to
+            float rounding. Can be changed on a trained policy (`--policy.inference_backend=compile`).
         beta_schedule: diffusers beta schedule name.
         beta_start: First beta; read by the "linear" and "scaled_linear" schedules only.
         beta_end: Last beta; read by the "linear" and "scaled_linear" schedules only.
@@ -154,6 +159,7 @@ class PocketDP3Config(PreTrainedConfig):
     # DDIM noise scheduler.
     num_train_timesteps: int = 100
     num_inference_steps: int = 2
+    inference_backend: Literal["eager", "compile"] = "eager"
     beta_schedule: str = "squaredcos_cap_v2"
     beta_start: float = 0.0001
     beta_end: float = 0.02
@@ -248,6 +254,8 @@ class PocketDP3Config(PreTrainedConfig):
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError(f"`num_inference_steps` must be at most `num_train_timesteps`, got "
                              f"{self.num_inference_steps=}, {self.num_train_timesteps=}")
+        if self.inference_backend not in ("eager", "compile"):
+            raise ValueError(f"`inference_backend` must be 'eager' or 'compile', got {self.inference_backend=}")
         if self.prediction_type not in ("sample", "epsilon"):
             raise ValueError(f"`prediction_type` must be 'sample' or 'epsilon', got {self.prediction_type=}")
         if self.beta_schedule not in _SCHEDULE_NAMES:

@@ -11,6 +11,7 @@ import copy
 import math
 import weakref
 from collections import deque
+from collections.abc import Callable
 
 import einops
 import safetensors.torch
@@ -420,16 +421,24 @@ class PocketDP3Model(nn.Module):
                 raise ValueError(f"`noise` must have shape {shape} (B, horizon, action dim), got "
                                  f"{tuple(noise.shape)}")
             x = noise.to(device=cond.device, dtype=cond.dtype)
-        steps = ddim_steps(scheduler, num_inference_steps)
+        return self.denoise_from(cond, x, ddim_steps(scheduler, num_inference_steps))
+
+    def denoise_from(self, cond: Tensor, x: Tensor, steps: list[DDIMStep]) -> Tensor:
+        """The DDIM loop from the initial sample: condition (B, G), noise (B, H, A) -> actions (B, H, A)."""
         if not isinstance(self.mixer, DiffusionMixer):  # the ablation denoisers: one plain call per step
             for step in steps:
-                x = step(self.mixer(x, torch.full((b,), step.timestep, device=cond.device), cond), x)
+                x = step(self.mixer(x, torch.full((x.shape[0],), step.timestep, device=cond.device), cond), x)
             return x
         modulations = self.mixer.modulations(tuple(step.timestep for step in steps), cond)  # K x (S, B, 1, 3D)
         for i, step in enumerate(steps):
             pred = self.mixer.denoise(x, [m[i] for m in modulations])
             x = step(pred, x)
         return x
+
+    def act(self, pointcloud: Tensor, state: Tensor | None, noise: Tensor, steps: list[DDIMStep]) -> Tensor:
+        """Observation to actions in one function (what `inference_backend="compile"` compiles):
+        pointcloud (B, T, N, C), state (B, T, S), noise (B, H, A) -> normalised actions (B, H, A)."""
+        return self.denoise_from(self.obs_encoder(pointcloud, state), noise, steps)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -541,6 +550,7 @@ class PocketDP3Policy(PreTrainedPolicy):
         # Training forward calls so far (the step whose noise is drawn next), restored from `ema_step` on load.
         self._train_step_host: int | None = None
         self._noise_generators: dict[torch.device, torch.Generator] = {}
+        self._compiled: dict[int, Callable] = {}  # inference_backend="compile": per model, `act` compiled
         self.register_load_state_dict_post_hook(_forget_host_counters)
         self._queues: dict[str, deque] = {}
         self.reset()
@@ -636,12 +646,38 @@ class PocketDP3Policy(PreTrainedPolicy):
         else:
             check_observation(batch, self.config, step_dims=2)
         model = self.inference_model
-        cond = model.encode(batch)
-        actions = model.sample(cond, self.noise_scheduler, self.config.num_inference_steps,
-                               noise=noise, generator=generator)
+        if self.config.inference_backend == "compile":
+            actions = self._act_compiled(model, batch, noise, generator)
+        else:
+            cond = model.encode(batch)
+            actions = model.sample(cond, self.noise_scheduler, self.config.num_inference_steps,
+                                   noise=noise, generator=generator)
         start = self.config.n_obs_steps - 1
         # float32 out even under autocast (lerobot-eval with use_amp): envs take numpy float actions.
         return actions[:, start : start + self.config.n_action_steps].float()
+
+    def _act_compiled(self, model: PocketDP3Model, batch: dict[str, Tensor], noise: Tensor | None,
+                      generator: torch.Generator | None) -> Tensor:
+        """`PocketDP3Model.act` through torch.compile (Inductor): compiled on the first call for each input shape,
+        dtype and device, then one fused program per call. The initial noise is drawn here, in float32 as the
+        eager path draws it for a float32 condition, so the same noise gives the same actions (to float
+        rounding: tests/test_compile_backend.py)."""
+        pointcloud, state = batch[OBS_POINTCLOUD], batch.get(OBS_STATE)
+        shape = (pointcloud.shape[0], self.config.horizon, self.config.action_feature.shape[0])
+        if noise is None:
+            noise = torch.randn(shape, device=pointcloud.device, generator=generator)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"`noise` must have shape {shape} (B, horizon, action dim), got {tuple(noise.shape)}")
+        compiled = self._compiled.get(id(model))
+        if compiled is None:
+            compiled = self._compiled[id(model)] = torch.compile(model.act, dynamic=False)
+        steps = ddim_steps(self.noise_scheduler, self.config.num_inference_steps)
+        try:
+            return compiled(pointcloud, state, noise.to(pointcloud.device, torch.float32), steps)
+        except torch._dynamo.exc.BackendCompilerFailed as e:  # e.g. no C++ compiler on a CPU, no Triton on a GPU
+            raise RuntimeError(f"inference_backend='compile' could not compile for {pointcloud.device.type} "
+                               f"({type(e.inner_exception).__name__}: {e.inner_exception}); it needs a C++ compiler "
+                               "on a CPU or Triton on a GPU. Use --policy.inference_backend=eager instead.") from e
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None,

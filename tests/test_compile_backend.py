@@ -1,0 +1,70 @@
+"""`inference_backend="compile"`: torch.compile of the observation-to-actions path gives the eager actions."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from conftest import make_batch, make_config
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+
+
+@pytest.fixture(scope="module")
+def policies():
+    """The same weights twice: eager and compiled (one compile per batch shape, about 20-60 s on a CPU)."""
+    torch.manual_seed(0)
+    eager = PocketDP3Policy(make_config()).eval()
+    compiled = PocketDP3Policy(dataclasses.replace(eager.config, inference_backend="compile")).eval()
+    compiled.load_state_dict(eager.state_dict())
+    return eager, compiled
+
+
+@pytest.mark.slow
+def test_same_noise_gives_the_eager_actions(policies):
+    eager, compiled = policies
+    batch = make_batch(eager.config, batch_size=2, with_action=False)
+    noise = torch.randn(2, eager.config.horizon, 4, generator=torch.Generator().manual_seed(1))
+    want = eager.predict_action_chunk(batch, noise=noise)
+    got = compiled.predict_action_chunk(batch, noise=noise)
+    assert got.shape == want.shape == (2, eager.config.n_action_steps, 4)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    # the compiled program is reused, and a generator pins the noise as in the eager path
+    got = compiled.predict_action_chunk(batch, generator=torch.Generator().manual_seed(3))
+    want = eager.predict_action_chunk(batch, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    # other weights (another observation) move the actions: the check can fail
+    other = make_batch(eager.config, batch_size=2, seed=5, with_action=False)
+    assert not torch.allclose(compiled.predict_action_chunk(other, noise=noise), want, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_select_action_runs_compiled_and_checks_noise_shape(policies):
+    eager, compiled = policies
+    step = {k: v[:, -1] for k, v in make_batch(eager.config, batch_size=2, with_action=False).items()}
+    eager.reset()
+    compiled.reset()
+    noise = torch.zeros(2, eager.config.horizon, 4)
+    torch.testing.assert_close(compiled.select_action(step, noise=noise), eager.select_action(step, noise=noise),
+                               atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="`noise` must have shape"):
+        compiled.predict_action_chunk(make_batch(eager.config, batch_size=2, with_action=False),
+                                      noise=torch.zeros(1, 3, 4))
+
+
+def test_unknown_backend_is_one_error():
+    with pytest.raises(ValueError, match="`inference_backend` must be 'eager' or 'compile'"):
+        make_config(inference_backend="onnx")
+
+
+@pytest.mark.slow
+def test_no_compiler_is_one_clear_error(monkeypatch):
+    """What a machine without a C++ compiler gets: one error that names the eager fallback."""
+    import torch._inductor.config as inductor_config
+
+    monkeypatch.setattr(inductor_config.cpp, "cxx", ("/nonexistent/bin/g++",))
+    monkeypatch.setattr(inductor_config, "fx_graph_cache", False)
+    torch._dynamo.reset()
+    policy = PocketDP3Policy(make_config(inference_backend="compile", n_points=32)).eval()
+    with pytest.raises(RuntimeError, match="could not compile for cpu.*--policy.inference_backend=eager"):
+        policy.predict_action_chunk(make_batch(policy.config, batch_size=1, with_action=False))
+    torch._dynamo.reset()
