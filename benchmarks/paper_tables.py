@@ -89,6 +89,14 @@ def _pct(x: float | None) -> str:
     return "not run" if x is None else f"{x:.1f}"
 
 
+def _cell(rs: list[dict], key: str) -> str:
+    """Mean over the seeds that ran; with several, their range and count too."""
+    values = [r[key] for r in rs if r.get(key) is not None]
+    if len(values) <= 1:
+        return _pct(values[0] if values else None)
+    return f"{statistics.mean(values):.1f} ({min(values):.0f}-{max(values):.0f}, {len(values)} seeds)"
+
+
 def main_table(work: Path, run_name: str, seeds: list[int], steps: int, batch: int) -> tuple[str, dict, list[str]]:
     rows, data, gaps = [], {}, []
     for task, name in TASKS:
@@ -102,8 +110,8 @@ def main_table(work: Path, run_name: str, seeds: list[int], steps: int, batch: i
                    if dp else "not run")
         minutes = _mean(base, "train_minutes")
         rows.append([
-            name, _pct(_mean(base, "sr5")), _pct(paper("PocketDP3-base", task)), _pct(_mean(base, "success")),
-            _pct(_mean(tiny, "sr5")) if task in ADROIT else "-", _pct(paper("PocketDP3-tiny", task)),
+            name, _cell(base, "sr5"), _pct(paper("PocketDP3-base", task)), _cell(base, "success"),
+            _cell(tiny, "sr5") if task in ADROIT else "-", _pct(paper("PocketDP3-tiny", task)),
             dp_cell, _pct(paper("DP", task)), _pct(paper("DP3", task)),
             f"{epochs:.0f} ({100 * epochs / PAPER_EPOCHS:.1f}%)" if epochs else "-",
             f"{minutes:.1f}" if minutes is not None else "-",
@@ -139,7 +147,7 @@ def ablation_table(work: Path, run_name: str, seeds: list[int]) -> tuple[str, di
             rs = load_runs(work, task, policy, run_name, seeds)
             ours, loss = _mean(rs, "sr5"), _mean(rs, "final_loss")
             ref_sr5, ref_loss = PAPER_ABLATION[policy][task]
-            row += [_pct(ours), f"{ref_sr5:.1f}", "-" if loss is None else f"{loss:.1e}", f"{ref_loss:.0e}"]
+            row += [_cell(rs, "sr5"), f"{ref_sr5:.1f}", "-" if loss is None else f"{loss:.1e}", f"{ref_loss:.0e}"]
             data[policy][task] = {"runs": rs, "paper": {"sr5": ref_sr5, "loss": ref_loss}}
             if ours is not None:
                 sr5s.append(ours)
@@ -172,7 +180,7 @@ def nfe_table(results_dir: Path) -> tuple[str, dict]:
     return md_table(headers, rows), results
 
 
-def plot(data: dict, out: Path) -> Path:
+def plot(data: dict, out: Path, title: str) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -196,7 +204,9 @@ def plot(data: dict, out: Path) -> Path:
                             for t, n in TASKS], fontsize=8)
     ax.set_ylabel("SR5 (%)")
     ax.set_ylim(0, 105)
-    ax.set_title("Ours (one seed, 1000 steps at batch 64, 2-core CPU) against the paper (3 seeds, 3000 epochs)")
+    seeds = max((len(data[t]["base"]) for t, _ in TASKS), default=0)
+    ax.set_title(f"Ours ({seeds} seed{'s' if seeds != 1 else ''} at most, {title}) against the paper (3 seeds, "
+                 "3000 epochs)", fontsize=9)
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
@@ -220,7 +230,8 @@ def main() -> None:
     nfe_md, nfe_data = nfe_table(args.out)
     tag = args.tag or args.device
     args.out.mkdir(parents=True, exist_ok=True)
-    png = plot(main_data, args.out / f"paper_tables_{tag}.png")
+    png = plot(main_data, args.out / f"paper_tables_{tag}.png",
+               f"{args.steps} steps at batch {args.batch_size}, 2-core CPU")
     budget = (f"{args.steps} optimizer steps at batch {args.batch_size}, bf16 autocast, seed(s) "
               f"{args.seeds}, 10 demos (demo scenes 0-9); lerobot-train evaluated every {args.eval_freq} steps on "
               f"{args.episodes} evaluation-stream scenes (seeds 0-{args.episodes - 1}); SR5 is the mean of the best "

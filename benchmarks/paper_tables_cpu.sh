@@ -12,6 +12,7 @@
 #
 #   bash benchmarks/paper_tables_cpu.sh            # LANES=2 jobs side by side, one thread each
 #   DEADLINE=06:40 bash benchmarks/paper_tables_cpu.sh   # start no job after DEADLINE - 8 min (UTC)
+#   EXTRA_SEEDS="1 2" (default): the training seeds run after seed 0's tables, Adroit first
 #
 # Resumable: every run caches under outputs/bench_success (and outputs/nfe); a rerun trains only what is missing,
 # then `python -m benchmarks.paper_tables` tables what is there.
@@ -29,16 +30,27 @@ CKPT=steps1000_bs64_seed0_ev500x20_no_image/train/checkpoints/last/pretrained_mo
 jobs() {
   for t in adroit-door adroit-hammer adroit-pen; do echo "main_base_$t|$PY -m benchmarks.success $MAIN --tasks $t --policies base --tag partial_main_$t"; done
   for t in adroit-hammer adroit-pen; do echo "dp_$t|$PY -m benchmarks.success $ADROIT_DP --tasks $t --policies diffusion-small --tag partial_adroit_dp_$t"; done
-  echo "demo_adroit-door|make demo TASK=adroit-door OUT=outputs/demo_adroit-door"
+  [ -f outputs/demo_adroit-door/summary.json ] || echo "demo_adroit-door|make demo TASK=adroit-door OUT=outputs/demo_adroit-door"
   for t in assembly-v3 disassemble-v3 hand-insert-v3 pick-place-wall-v3 push-v3 reach-wall-v3 stick-push-v3; do
     echo "main_base_$t|$PY -m benchmarks.success $MAIN --tasks $t --policies base --tag partial_main_$t"
   done
   for t in adroit-door adroit-hammer adroit-pen; do echo "main_tiny_$t|$PY -m benchmarks.success $MAIN --tasks $t --policies tiny --tag partial_main_tiny_$t"; done
   for t in door hammer pen; do
-    echo "nfe_$t|$PY -m benchmarks.nfe --env-type adroit_pointcloud --run $t=$RUNS/adroit-$t/base/$CKPT --nfe 1,2,5,10 --episodes 40 --batch-size 40 --tag partial_cpu_$t"
+    [ -f "benchmarks/results/nfe_partial_cpu_$t.json" ] || echo "nfe_$t|$PY -m benchmarks.nfe --env-type adroit_pointcloud --run $t=$RUNS/adroit-$t/base/$CKPT --nfe 1,2,5,10 --episodes 40 --batch-size 40 --tag partial_cpu_$t"
   done
   for d in mlp unet; do
     for t in adroit-door adroit-hammer adroit-pen; do echo "ablation_${d}_$t|$PY -m benchmarks.success $MAIN --tasks $t --policies base-$d --tag partial_ablation_${d}_$t"; done
+  done
+  # more training seeds, as the CPU time allows: Adroit (base and tiny) first, then MetaWorld (base)
+  for s in ${EXTRA_SEEDS:-1 2}; do
+    for p in base tiny; do
+      for t in adroit-door adroit-hammer adroit-pen; do echo "main_${p}_${t}_seed$s|$PY -m benchmarks.success ${MAIN/--seeds 0/--seeds $s} --tasks $t --policies $p --tag partial_main_${p}_${t}_seed$s"; done
+    done
+  done
+  for s in ${EXTRA_SEEDS:-1 2}; do
+    for t in assembly-v3 disassemble-v3 hand-insert-v3 pick-place-wall-v3 push-v3 reach-wall-v3 stick-push-v3; do
+      echo "main_base_${t}_seed$s|$PY -m benchmarks.success ${MAIN/--seeds 0/--seeds $s} --tasks $t --policies base --tag partial_main_${t}_seed$s"
+    done
   done
 }
 
@@ -54,4 +66,4 @@ export -f run_job
 export LOGS DEADLINE
 
 jobs | xargs -d '\n' -P "$LANES" -I{} bash -c 'run_job "$1"' _ {}
-$PY -m benchmarks.paper_tables
+$PY -m benchmarks.paper_tables --seeds "0,$(echo ${EXTRA_SEEDS:-1 2} | tr ' ' ',')"

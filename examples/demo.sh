@@ -7,14 +7,15 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1 WANDB_MODE=disabled PYTHON
 export TASK="${TASK:-button-press-topdown-v3}"
 OUT="${OUT:-outputs/demo}"
 export DATA="$OUT/data/$TASK" RUN="$OUT/train" EVAL_OUT="$OUT/eval"
-# Defaults per task, chosen for about 15 minutes in all on a 2-core CPU. assembly-v3 (hard): 1600 steps at batch
-# 128 and no evaluation during training (the final one below is the result); other tasks: 1500 steps at batch 64,
-# evaluated at 750 and 1500 too. Any of the three can be set.
+# Defaults per task, chosen for about 15 minutes in all on a 2-core CPU: PocketDP3-tiny, 1500 steps at batch 64,
+# evaluated at 750 and 1500 too; assembly-v3 (hard) trains PocketDP3-base, which learns it in far fewer samples
+# than tiny (README "The main job on a hard task"). VARIANT, STEPS, BATCH and EVAL_FREQ can each be set.
+default_variant=tiny default_steps=1500 default_batch=64 default_eval_freq=750
 case "$TASK" in
-  assembly-v3) default_steps=1600 default_batch=128 default_eval_freq=0 ;;
-  *) default_steps=1500 default_batch=64 default_eval_freq=750 ;;
+  assembly-v3) default_variant=base ;;
 esac
-export STEPS="${STEPS:-$default_steps}" BATCH="${BATCH:-$default_batch}" EVAL_FREQ="${EVAL_FREQ:-$default_eval_freq}"
+export VARIANT="${VARIANT:-$default_variant}" STEPS="${STEPS:-$default_steps}" BATCH="${BATCH:-$default_batch}"
+export EVAL_FREQ="${EVAL_FREQ:-$default_eval_freq}"
 start=$(date +%s)
 
 # LeRobot prints a long torchcodec/FFmpeg warning at import on machines without FFmpeg; it is harmless here
@@ -25,7 +26,7 @@ mkdir -p "$OUT"
 echo "== 1/3 collect 10 expert demos of $TASK"
 examples/collect.sh 2>&1 | tee "$OUT/collect.log" | quiet
 t_collect=$(date +%s)
-echo "== 2/3 train PocketDP3-tiny for $STEPS steps (batch $BATCH, bf16 autocast)$([ "$EVAL_FREQ" -gt 0 ] && echo ", evaluating every $EVAL_FREQ steps")"
+echo "== 2/3 train PocketDP3-$VARIANT for $STEPS steps (batch $BATCH, bf16 autocast)$([ "$EVAL_FREQ" -gt 0 ] && echo ", evaluating every $EVAL_FREQ steps")"
 rm -rf "$RUN"
 examples/train.sh 2>&1 | tr '\r' '\n' | grep --line-buffered -E "ot_train.py.*(step:[0-9]+[0-9K]* |Eval policy|End of training)|Suite overall" \
   | sed -u -E "s/.*ot_train.py:[0-9]+ //; s/.*'pc_success': ([0-9]+)[0-9.]*, 'n_episodes': ([0-9]+).*/  success \1% of \2 episodes/" || true

@@ -75,7 +75,8 @@ def main() -> None:
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     dataset = LeRobotDataset(f"local/mw-{args.task}", root=data)
     latency = chunk_latency_ms(policy, ckpt, dataset)
-    curve_title = f"PocketDP3-tiny on {args.task}, " + (
+    name = f"PocketDP3-{policy.config.variant}"
+    curve_title = f"{name} on {args.task}, " + (
         f"seeds {train_scenes.seeds[0]}-{train_scenes.seeds[1]}" if train_scenes and train_scenes.seeds else "unseeded")
     if train_scenes and uses_scene_streams(train_scenes.env_type):
         curve_title += " (evaluation scenes)"
@@ -85,6 +86,7 @@ def main() -> None:
 
     summary = {
         "task": args.task,
+        "policy": name,
         "success_rate": final.success,
         "eval_episodes": final.n_episodes,
         "eval_scenes": describe_scenes(final_scenes),
@@ -103,7 +105,7 @@ def main() -> None:
     print()
     print("=" * 72)
     suite = "Adroit" if env_type_for(args.task) == "adroit_pointcloud" else "MetaWorld"
-    print(f"PocketDP3-tiny on {suite} {args.task}  ({len(demo_seeds)} demos, CPU)")
+    print(f"{name} on {suite} {args.task}  ({len(demo_seeds)} demos, CPU)")
     kept_apart = streamed and uses_scene_streams(final_scenes.env_type)
     print(f"  demos: {demo_scenes}" + ("; no evaluation below can start from one of them" if kept_apart else ""))
     print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes "

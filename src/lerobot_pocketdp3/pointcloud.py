@@ -266,7 +266,10 @@ def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7) -> F
 
     Uses ``fpsample.bucket_fps_kdline_sampling`` (bucket FPS on a KD-tree of height ``h``; the
     fastest variant, about 5 ms for 16k -> 512 on one CPU core). The tree height is lowered for
-    clouds smaller than ``2**h`` points.
+    clouds smaller than ``2**h`` points. Every height gives exact farthest point sampling (each next point
+    the farthest from those chosen; checked against a plain loop), but fpsample 1.0.2 reads ``start_idx``
+    in its tree's order, so the first point is the tree's first, not ``points[0]``, and another height
+    starts elsewhere and picks other (equally spread) points.
 
     Args:
         points: (M, 3) points, M >= ``n_samples``.
