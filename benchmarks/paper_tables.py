@@ -121,20 +121,25 @@ def main_table(work: Path, run_name: str, seeds: list[int], steps: int, batch: i
         ours = _mean(base, "sr5")
         if ours is not None and epochs:
             ref = paper("PocketDP3-base", task)
-            where = "at" if abs(ours - ref) < 5 else ("above" if ours > ref else f"{ref - ours:.1f} points below")
-            gaps.append(f"- **{name}**: base SR5 {ours:.1f}% against the paper's {ref:.1f}%, {where} the paper, "
-                        f"after {epochs:.0f} epochs ({100 * epochs / PAPER_EPOCHS:.1f}% of its 3000), "
-                        f"{minutes:.1f} training minutes here.")
+            where = ("within 5 points of" if abs(ours - ref) < 5 else
+                     f"{ours - ref:.1f} points above" if ours > ref else f"{ref - ours:.1f} points below")
+            final = _mean(base, "success")
+            gaps.append(f"- **{name}**: base SR5 {ours:.1f}% (final weights {final:.0f}%) against the paper's "
+                        f"{ref:.1f}%: {where} the paper, after {steps} steps at batch {batch} = {epochs:.0f} epochs, "
+                        f"{100 * epochs / PAPER_EPOCHS:.1f}% of the paper's 3000 ({minutes:.1f} min of lerobot-train "
+                        f"here).")
         else:
             gaps.append(f"- **{name}**: not run yet (`bash benchmarks/paper_tables_cpu.sh` trains it).")
     done = [data[t]["base"] for t, _ in TASKS if data[t]["base"]]
-    avg = (statistics.mean(_mean(b, "sr5") for b in done) if len(done) == len(TASKS) else None)
-    rows.append(["Avg.", _pct(avg), _pct(statistics.mean(PAPER_MAIN["PocketDP3-base"])), "", "",
+    full = len(done) == len(TASKS)
+    avg = statistics.mean(_mean(b, "sr5") for b in done) if full else None
+    avg_final = statistics.mean(_mean(b, "success") for b in done) if full else None
+    rows.append(["Avg.", _pct(avg), _pct(statistics.mean(PAPER_MAIN["PocketDP3-base"])), _pct(avg_final), "",
                  _pct(statistics.mean(PAPER_MAIN["PocketDP3-tiny"])), "", _pct(statistics.mean(PAPER_MAIN["DP"])),
                  _pct(statistics.mean(PAPER_MAIN["DP3"])), "", ""])
     headers = ["task", "base SR5 (ours)", "base (paper)", "base final (ours)", "tiny SR5 (ours)", "tiny (paper)",
                "LeRobot DP-small (ours, 3 CPU min)", "DP (paper)", "DP3 (paper)", "epochs (of paper's 3000)",
-               "train min"]
+               "lerobot-train min"]
     return md_table(headers, rows), data, gaps
 
 
@@ -240,7 +245,9 @@ def main() -> None:
         f"Budget of every cell of ours: {budget}. The paper: 3 seeds, {PAPER_EPOCHS} epochs at batch 128, an "
         "evaluation of 20 rollouts every 200 epochs, SR5 over those.",
         "### Main table (SR5 %)", main_md,
-        "base final: the success of the final weights (lerobot-train's last evaluation). LeRobot DP-small: "
+        "base final: the success of the final weights (lerobot-train's last evaluation). lerobot-train min: the "
+        "run's wall time with its start-up and its evaluations, as run (two jobs side by side on the 2 cores, one "
+        "torch thread each, by `benchmarks/paper_tables_cpu.sh`). LeRobot DP-small: "
         "LeRobot's DiffusionPolicy with down_dims 64/128/256, trained for 3 CPU minutes (its step count in "
         "brackets), final lerobot-eval on seeds 1000-1019; at 1.6 s per step, 1000 steps would cost it about 27 "
         "minutes per task, which is why it is not at this table's budget. DP and DP3 (paper) are the paper's "

@@ -4,9 +4,10 @@
 # LeRobot's DiffusionPolicy (diffusion-small) on door, the cell the CPU budget allowed. Resumable: each call reuses
 # the runs already in outputs/bench_success; the last call only tables what is there.
 #   bash benchmarks/success_adroit_cpu.sh
-# The cells it leaves out (DiffusionPolicy on hammer and pen) come from
+# The cells it leaves out (DiffusionPolicy on hammer and pen) come from benchmarks/paper_tables_cpu.sh (its dp_* jobs,
+# one torch thread each beside another job), i.e.
 #   python -m benchmarks.success --batch-size 64 --budget minutes:3 --max-minutes 3 --episodes 20 --seeds 0 \
-#     --tasks adroit-hammer,adroit-pen --policies diffusion-small --tag partial_adroit
+#     --tasks adroit-hammer --policies diffusion-small --tag partial_adroit_dp_adroit-hammer    (and adroit-pen)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}

@@ -61,8 +61,9 @@ def test_main_table_cells_budget_and_gap_sentences(tmp_path):
     assert cells[6] == "not run"
     assert cells[9] == "64 (2.1%)"  # 1000 steps x 64 / 1000 frames = 64 epochs of the paper's 3000
     assert data["adroit-door"]["base"][0]["evals"] == [(500, 10.0), (1000, 30.0)]
-    assert "**Door**: base SR5 20.0% against the paper's 54.3%, 34.3 points below" in "\n".join(gaps)
-    assert "2.1% of its 3000" in "\n".join(gaps)
+    text = "\n".join(gaps)
+    assert "**Door**: base SR5 20.0% (final weights 30%) against the paper's 54.3%: 34.3 points below" in text
+    assert "64 epochs, 2.1% of the paper's 3000" in text
     hammer = next(line for line in md.splitlines() if line.startswith("| Hammer "))
     assert "not run" in hammer and "100.0" in hammer
     assert any("**Push**: not run yet" in g for g in gaps)
