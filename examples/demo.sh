@@ -8,7 +8,7 @@ export TASK="${TASK:-button-press-topdown-v3}"
 OUT="${OUT:-outputs/demo}"
 export DATA="$OUT/data/$TASK" RUN="$OUT/train" EVAL_OUT="$OUT/eval"
 # Defaults per task, chosen for about 15 minutes in all on a 2-core CPU: PocketDP3-tiny, 1500 steps at batch 64,
-# evaluated at 750 and 1500 too; assembly-v3 (hard) trains PocketDP3-base, which learns it in far fewer samples
+# evaluated at 750 and 1500 too; assembly-v3 (hard) trains PocketDP3-base, which learns it in fewer samples
 # than tiny (README "The main job on a hard task"). VARIANT, STEPS, BATCH and EVAL_FREQ can each be set.
 default_variant=tiny default_steps=1500 default_batch=64 default_eval_freq=750
 case "$TASK" in
