@@ -249,9 +249,9 @@ def main() -> None:
         "run's wall time with its start-up and its evaluations, as run (two jobs side by side on the 2 cores, one "
         "torch thread each, by `benchmarks/paper_tables_cpu.sh`). LeRobot DP-small: "
         "LeRobot's DiffusionPolicy with down_dims 64/128/256, trained for 3 CPU minutes (its step count in "
-        "brackets), final lerobot-eval on seeds 1000-1019; at 1.6 s per step, 1000 steps would cost it about 27 "
-        "minutes per task, which is why it is not at this table's budget. DP and DP3 (paper) are the paper's "
-        "numbers.",
+        "brackets), final lerobot-eval on seeds 1000-1019; at 1.6 s per step (its door calibration), 1000 steps "
+        "would cost it about 27 minutes per task, which is why it is not at this table's budget. DP and DP3 "
+        "(paper) are the paper's numbers.",
         "### Where we are below the paper", "\n".join(gaps),
         "### Denoiser ablation (Adroit, same budget)", abl_md,
         "loss (ours): mean of the last 5 logged training losses (every 10 steps) of the run, the diffusion MSE "

@@ -32,7 +32,7 @@ def test_same_noise_gives_the_eager_actions(policies):
     got = compiled.predict_action_chunk(batch, generator=torch.Generator().manual_seed(3))
     want = eager.predict_action_chunk(batch, generator=torch.Generator().manual_seed(3))
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
-    # other weights (another observation) move the actions: the check can fail
+    # another observation moves the actions: the comparison above can fail
     other = make_batch(eager.config, batch_size=2, seed=5, with_action=False)
     assert not torch.allclose(compiled.predict_action_chunk(other, noise=noise), want, atol=1e-3)
 

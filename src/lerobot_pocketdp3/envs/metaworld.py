@@ -470,8 +470,6 @@ class MetaWorldPointCloudEnvConfig(EnvConfig):
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """{task name: {0: VectorEnv of n_envs copies}}; async envs start their workers by forkserver."""
-        if n_envs < 1:
-            raise ValueError(f"n_envs must be at least 1, got {n_envs}")
         require_metaworld()
         factory_kwargs = tuple(sorted(self.gym_kwargs.items()))
         return make_vector_envs(lambda task: MetaWorldPointCloudEnvFactory(task, factory_kwargs), self.tasks, n_envs,
