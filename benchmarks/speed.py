@@ -9,8 +9,8 @@ Three parts, each interleaved over rounds so that load drift hits both alike:
    backward (``pointnet_winners_backward=False``), to show what the winners-only backward gives alone.
 2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
    and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages;
-   plus the new code with ``fps_tree_height`` 4 instead of 7 (exact FPS too, from another start point, so other
-   points: an option).
+   plus the new code with ``fps_search_height=4`` (the FPS search on a height-4 KD-tree from today's start
+   point: the same points here, where no two candidates tie; an option).
 3. **Evaluation**: lerobot-eval's own ``eval_policy`` on a synchronous vector env of 20 MetaWorld assembly-v3
    envs (evaluation scenes, seeds 1000-1019), an untrained tiny policy so that every episode runs its 200 steps,
    under bf16 autocast as lerobot-eval runs a ``use_amp`` checkpoint (and the new code in fp32, as
@@ -197,12 +197,11 @@ def bench_latency(device, n_calls: int, n_warmup: int, rounds: int) -> tuple[lis
         runners.append(LatencyRunner(f"new, {variant}, compiled (--policy.inference_backend=compile)", base,
                                      _compiled(new), True, pipe, depth, stats, device))
         if variant == "tiny":
-            runners.append(LatencyRunner(f"new, {variant}, FPS tree height 4 (other start point)", base,
-                                         copy.deepcopy(new), True, replace(pipe, fps_tree_height=4), depth, stats,
-                                         device))
-            runners.append(LatencyRunner(f"new, {variant}, compiled, FPS tree height 4 (other start point)", base,
-                                         _compiled(new), True, replace(pipe, fps_tree_height=4), depth, stats,
-                                         device))
+            fast_fps = replace(pipe, fps_search_height=4)  # the same start point, a height-4 search tree
+            runners.append(LatencyRunner(f"new, {variant}, FPS search height 4 (same start)", base,
+                                         copy.deepcopy(new), True, fast_fps, depth, stats, device))
+            runners.append(LatencyRunner(f"new, {variant}, compiled, FPS search height 4 (same start)", base,
+                                         _compiled(new), True, fast_fps, depth, stats, device))
             amp = f"today, {variant}, bf16 autocast"  # as lerobot-eval runs a use_amp checkpoint
             runners.append(LatencyRunner(amp, amp, copy.deepcopy(old), False, pipe, depth, stats, device, amp=True))
             runners.append(LatencyRunner(f"new, {variant}, bf16 autocast", amp, copy.deepcopy(new), True, pipe,

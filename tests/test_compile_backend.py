@@ -51,6 +51,29 @@ def test_select_action_runs_compiled_and_checks_noise_shape(policies):
                                       noise=torch.zeros(1, 3, 4))
 
 
+@pytest.mark.slow
+def test_changed_weights_are_seen_by_the_compiled_program(policies):
+    """Weights loaded into a compiled policy, or changed in place as an optimizer step does, give the new weights'
+    actions: the program reads the weights, they are not constants baked into it."""
+    eager, compiled = policies
+    compiled.reset()  # empty observation queues: the batch below is what both policies see
+    batch = make_batch(eager.config, batch_size=2, with_action=False)
+    noise = torch.randn(2, eager.config.horizon, 4, generator=torch.Generator().manual_seed(2))
+    before = compiled.predict_action_chunk(batch, noise=noise)
+    torch.manual_seed(7)
+    other = PocketDP3Policy(eager.config).eval()
+    compiled.load_state_dict(other.state_dict())
+    got = compiled.predict_action_chunk(batch, noise=noise)
+    torch.testing.assert_close(got, other.predict_action_chunk(batch, noise=noise), atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(got, before, atol=1e-3)
+    with torch.no_grad():  # an in-place update, as an optimizer step does
+        next(compiled.inference_model.parameters()).add_(0.5)
+        next(other.inference_model.parameters()).add_(0.5)
+    torch.testing.assert_close(compiled.predict_action_chunk(batch, noise=noise),
+                               other.predict_action_chunk(batch, noise=noise), atol=1e-5, rtol=1e-5)
+    compiled.load_state_dict(eager.state_dict())
+
+
 def test_unknown_backend_is_one_error():
     with pytest.raises(ValueError, match="`inference_backend` must be 'eager' or 'compile'"):
         make_config(inference_backend="onnx")

@@ -113,6 +113,45 @@ def test_fps_is_deterministic_and_spreads_points():
     assert min_gap(a) > 2 * min_gap(pts[:64])
 
 
+def _min_sq_dist(points, chosen):
+    return ((points[:, None, :] - chosen[None]) ** 2).sum(-1).min(1)
+
+
+@pytest.mark.parametrize("n_points", [700, 2500, 5000])
+@pytest.mark.parametrize("search_h", [3, 4, 5])
+def test_fps_search_height_keeps_the_start_and_the_points(n_points, search_h):
+    """Another search tree from the same start: on a tie-free cloud, exactly the default's points, in order."""
+    pts = np.random.default_rng(n_points).uniform(-1, 1, size=(n_points, 3)).astype(np.float32) * [1.0, 0.4, 0.7]
+    want = farthest_point_sampling(pts, 128)
+    got = farthest_point_sampling(pts, 128, search_h=search_h)
+    np.testing.assert_array_equal(got, want)
+    # and it is farthest point sampling: each next point is the farthest from those before it
+    pts32 = pts.astype(np.float32)
+    for k in (1, 17, 127):
+        d = _min_sq_dist(pts32, got[:k])
+        np.testing.assert_allclose(_min_sq_dist(got[k : k + 1], got[:k]), d.max(), rtol=1e-6)
+    # a plain other height starts elsewhere: the start is what search_h keeps
+    assert not np.array_equal(farthest_point_sampling(pts, 128, h=search_h)[0], want[0])
+
+
+def test_fps_search_height_falls_back_when_the_start_moves(monkeypatch):
+    """If the search tree did not keep the start at its first place, the plain call's points are returned."""
+    import fpsample
+
+    pts = np.random.default_rng(3).uniform(size=(1000, 3)).astype(np.float32)
+    want = farthest_point_sampling(pts, 64)
+    real = fpsample.bucket_fps_kdline_sampling
+
+    def start_moved(cloud, n, h, start_idx):
+        idx = np.asarray(real(cloud, n, h=h, start_idx=start_idx))
+        return idx[::-1].copy() if h == 4 and n > 1 else idx  # the search tree's first point is not index 0
+
+    monkeypatch.setattr(fpsample, "bucket_fps_kdline_sampling", start_moved)
+    np.testing.assert_array_equal(farthest_point_sampling(pts, 64, search_h=4), want)
+    with pytest.raises(ValueError, match="FPS search tree height must be >= 1, got 0"):
+        farthest_point_sampling(pts, 64, search_h=0)
+
+
 def test_few_points_are_repeated_not_zero_padded():
     pts = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.2, 0.3, 0.4]])
     out = sample_fixed_size(pts, 12, min_points=5)

@@ -261,7 +261,8 @@ def _world_points_in_box(depth: NDArray, intrinsics: CameraIntrinsics, pose: Cam
     return world[keep]
 
 
-def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7) -> FloatArray:
+def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7, search_h: int | None = None
+                            ) -> FloatArray:
     """Farthest point sampling with a fixed start, so the same cloud always gives the same sample.
 
     Uses ``fpsample.bucket_fps_kdline_sampling`` (bucket FPS on a KD-tree of height ``h``; the
@@ -271,10 +272,19 @@ def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7) -> F
     in its tree's order, so the first point is the tree's first, not ``points[0]``, and another height
     starts elsewhere and picks other (equally spread) points.
 
+    ``search_h`` runs the search on a tree of another height from the same start point: the start is the
+    height-``h`` tree's first point (one tree build, no search), moved to index 0, where the ``search_h``
+    tree keeps it. The result is exact FPS from the same start, so the same points as ``search_h=None``
+    except where two candidates are equally far from the chosen ones (float32 ties, common on flat
+    rendered surfaces), which each tree breaks its own way. On 1-4k point clouds height 4 is about 1.8x
+    faster than 7 (benchmarks/README). If the start was not kept (a split value rounded onto the start
+    point's coordinate), the plain height-``h`` call is made.
+
     Args:
         points: (M, 3) points, M >= ``n_samples``.
         n_samples: number of points to keep.
-        h: KD-tree height of the bucket method.
+        h: KD-tree height of the bucket method; its tree's first point is the start.
+        search_h: KD-tree height of the search (None: ``h``).
 
     Returns:
         (n_samples, 3) float32, a subset of ``points`` (every point when ``n_samples == M``).
@@ -286,12 +296,26 @@ def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7) -> F
         raise ValueError(f"points must have shape (M, 3), got {pts.shape}")
     if not 0 < n_samples <= len(pts):
         raise ValueError(f"cannot sample {n_samples} points from a cloud of {len(pts)}")
+    if search_h is not None and search_h < 1:
+        raise ValueError(f"the FPS search tree height must be >= 1, got {search_h}")
     if n_samples == len(pts):
         return pts.copy()
     if n_samples == 1:
         return pts[:1].copy()
-    # fpsample requires 2**h <= M.
-    height = max(1, min(h, int(math.log2(len(pts)))))
+
+    def clamp(height: int) -> int:  # fpsample requires 2**h <= M.
+        return max(1, min(height, int(math.log2(len(pts)))))
+
+    height = clamp(h)
+    search = clamp(search_h) if search_h is not None else height
+    if search != height:
+        start = int(fpsample.bucket_fps_kdline_sampling(pts, 1, h=height, start_idx=0)[0])
+        swapped = pts.copy()
+        swapped[[0, start]] = swapped[[start, 0]]
+        idx = np.asarray(fpsample.bucket_fps_kdline_sampling(swapped, n_samples, h=search, start_idx=0),
+                         dtype=np.int64)
+        if idx[0] == 0:
+            return swapped[idx]
     # start_idx fixed: left as None, fpsample picks a random start point.
     idx = fpsample.bucket_fps_kdline_sampling(pts, n_samples, h=height, start_idx=0)
     return pts[np.asarray(idx, dtype=np.int64)]
@@ -304,6 +328,7 @@ def sample_fixed_size(
     min_points: int = DEFAULT_MIN_POINTS,
     box: CropBox | None = None,
     h: int = 7,
+    search_h: int | None = None,
 ) -> FloatArray:
     """Bring a cropped cloud (K, 3) to exactly (n_points, 3) float32 (see the module's few-points rule).
 
@@ -312,7 +337,8 @@ def sample_fixed_size(
         n_points: N, the output size.
         min_points: fewest points accepted; fewer raises :class:`ValueError`.
         box: the crop box, named in the error message when given.
-        h: KD-tree height for :func:`farthest_point_sampling`.
+        h: KD-tree height for :func:`farthest_point_sampling` (its first point is the start).
+        search_h: KD-tree height of the search in :func:`farthest_point_sampling` (None: ``h``).
     """
     if n_points <= 0:
         raise ValueError(f"n_points must be positive, got {n_points}")
@@ -325,7 +351,7 @@ def sample_fixed_size(
             f"only {k} points{where}, fewer than the minimum of {need}: check the camera pose and the crop box"
         )
     if k >= n_points:
-        return farthest_point_sampling(pts, n_points, h=h)
+        return farthest_point_sampling(pts, n_points, h=h, search_h=search_h)
     return pts[np.arange(n_points) % k]
 
 
@@ -334,7 +360,9 @@ class PointCloudPipeline:
     """Depth (H, W) -> (n_points, 3) float32 world points: back-project, crop, sample.
 
     The per-pixel rays are computed once per pipeline. The stages are the module-level functions,
-    so a benchmark can time them one by one.
+    so a benchmark can time them one by one. ``fps_tree_height`` picks the FPS start point (its KD-tree's
+    first point) and ``fps_search_height`` the tree the search runs on (None: the same; 4 is about 1.8x
+    faster on 1-4k points and gives the same points up to float32 ties: :func:`farthest_point_sampling`).
     """
 
     intrinsics: CameraIntrinsics
@@ -343,6 +371,7 @@ class PointCloudPipeline:
     n_points: int = 512
     min_points: int = DEFAULT_MIN_POINTS
     fps_tree_height: int = 7
+    fps_search_height: int | None = None
 
     def __post_init__(self) -> None:
         if self.n_points <= 0:
@@ -366,7 +395,8 @@ class PointCloudPipeline:
     def sample(self, points: NDArray) -> FloatArray:
         """Stage 3: (K, 3) -> (n_points, 3) by farthest point sampling and the few-points rule."""
         return sample_fixed_size(
-            points, self.n_points, min_points=self.min_points, box=self.box, h=self.fps_tree_height
+            points, self.n_points, min_points=self.min_points, box=self.box, h=self.fps_tree_height,
+            search_h=self.fps_search_height,
         )
 
     def world_points_in_box(self, depth: NDArray) -> FloatArray:
