@@ -174,6 +174,31 @@ class LatencyRunner:
         return sw.stages
 
 
+    def episode_step(self) -> tuple[str, dict[str, float]]:
+        """One control step through `select_action`, as lerobot-eval runs it: depth -> points -> preprocessor ->
+        select_action -> postprocessor. Returns the step's kind ("chunk": a chunk is sampled; "history": the
+        observation is one the next chunk uses, which the new code encodes now; "queued") and its stages."""
+        from lerobot.utils.constants import ACTION
+
+        queued = len(self.policy._queues[ACTION])
+        kind = "chunk" if queued == 0 else "history" if queued < self.policy.config.n_obs_steps else "queued"
+        sw = Stopwatch(self.device)
+        cloud = self.pipe.sample(self.pipe.world_points_in_box(self.depth)) if self.fused else \
+            pointcloud_today.sample_fixed_size(
+                pointcloud_today.crop_to_box(pointcloud_today.depth_to_world_points(
+                    self.depth, self.pipe.intrinsics, self.pipe.pose, self.pipe.rays), self.pipe.box),
+                self.pipe.n_points, min_points=self.pipe.min_points, box=self.pipe.box, h=self.pipe.fps_tree_height)
+        sw.lap("points")
+        obs = self.pre({OBS_POINTCLOUD: cloud, OBS_STATE: self.state})
+        sw.lap("normalise", synchronize=True)
+        with self.autocast():
+            action = self.policy.select_action(obs)
+        sw.lap("policy", synchronize=True)
+        self.post(action).numpy()
+        sw.lap("unnormalise")
+        return kind, sw.stages
+
+
 def _compiled(policy):
     """A copy of `policy` with `inference_backend="compile"` (compiled at its first, warm-up, call)."""
     twin = copy.deepcopy(policy)
@@ -223,6 +248,51 @@ def bench_latency(device, n_calls: int, n_warmup: int, rounds: int) -> tuple[lis
                         "model_vs_today": m / base_m, "e2e_vs_today": e / base_e,
                         "stages": {s: summarize(e2e[r.name][s]) for s in stage_names}}
     return rows, stage_rows, data
+
+
+def bench_episode(device, n_chunks: int, rounds: int) -> tuple[list, dict]:
+    """Control steps through `select_action` (batch 1, 2 DDIM steps, n_action_steps 8, n_obs_steps 2): the median
+    end-to-end time of each kind of step. Today's chunk step encodes both observations; the new one encodes the
+    newest only, the other having been encoded in the step before it ("history" step)."""
+    from dataclasses import replace
+
+    stats = metaworld_like_stats()
+    pipe, depth = synthetic_scene()
+    fast = replace(pipe, fps_search_height=4)
+    runners = []
+    for variant in ("tiny", "base"):
+        old, new = _pair(variant, device)
+        base = f"today, {variant}"
+        runners += [LatencyRunner(base, base, old, False, pipe, depth, stats, device),
+                    LatencyRunner(f"new, {variant}", base, new, True, pipe, depth, stats, device),
+                    LatencyRunner(f"new, {variant}, compiled", base, _compiled(new), True, pipe, depth, stats, device),
+                    LatencyRunner(f"new, {variant}, compiled, FPS search height 4", base, _compiled(new), True, fast,
+                                  depth, stats, device)]
+    cycle = runners[0].policy.config.n_action_steps
+    times = {r.name: defaultdict(list) for r in runners}
+    for r in runners:  # warm-up: compiles, caches
+        r.policy.reset()
+        for _ in range(3 * cycle):
+            r.episode_step()
+    per_round = max(1, n_chunks // rounds)
+    for _ in range(rounds):
+        for r in runners:
+            for _ in range(per_round * cycle):
+                kind, stages = r.episode_step()
+                times[r.name][kind].append(sum(stages.values()))
+                times[r.name][f"{kind} policy"].append(stages["policy"])
+    rows, data = [], {}
+    for r in runners:
+        t = times[r.name]
+        med = {k: statistics.median(v) for k, v in t.items()}
+        base = statistics.median(times[r.baseline]["chunk"])
+        whole = [v for k, v in t.items() if " " not in k]  # the three kinds, not their "policy" parts
+        mean_step = sum(map(sum, whole)) / sum(map(len, whole))
+        rows.append([r.name, fmt(1000 * med["chunk"], 3), f"{med['chunk'] / base:.2f}x", fmt(1000 * med["history"], 3),
+                     fmt(1000 * med["queued"], 3), fmt(1000 * mean_step, 3), len(t["chunk"])])
+        data[r.name] = {k: summarize(v) for k, v in t.items()} | {"mean_step_s": mean_step,
+                                                                  "chunk_vs_today": med["chunk"] / base}
+    return rows, data
 
 
 # --------------------------------------------------------------------------------------------------
@@ -331,6 +401,12 @@ def main() -> None:
             + "\n\nEnd-to-end stages (medians, ms):\n\n"
             + md_table(["Implementation", "back-project + crop", "FPS", "normalise", "sampling", "unnormalise"],
                        s_rows))
+    ep_rows, data["episode"] = bench_episode(device, n_chunks=10 if quick else 100, rounds=2 if quick else 5)
+    body += ("\n\n### Control steps through select_action, depth image to action, batch 1 (medians, ms)\n\n"
+             "Every 8th step samples a chunk; the step before it is the one whose observation the chunk also uses "
+             "(2 observation steps), which the new code encodes as it arrives.\n\n"
+             + md_table(["Implementation", "Chunk step", "vs today", "Step before a chunk", "Other steps",
+                         "Mean step", "Chunk steps timed"], ep_rows))
     if not args.skip_eval:
         e_table, e_data = bench_eval(device, 4 if quick else args.eval_episodes, args.task)
         body += (f"\n\n### Evaluation: lerobot-eval's eval_policy, {4 if quick else args.eval_episodes} episodes of "

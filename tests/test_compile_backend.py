@@ -39,13 +39,20 @@ def test_same_noise_gives_the_eager_actions(policies):
 
 @pytest.mark.slow
 def test_select_action_runs_compiled_and_checks_noise_shape(policies):
+    """An episode of select_action calls: the compiled programs (history encoded as it arrives, the chunk step)
+    give the eager actions."""
     eager, compiled = policies
-    step = {k: v[:, -1] for k, v in make_batch(eager.config, batch_size=2, with_action=False).items()}
+    cfg = eager.config
+    g = torch.Generator().manual_seed(4)
+    episode = [{k: torch.rand(2, *ft.shape, generator=g) * 2 - 1 for k, ft in cfg.input_features.items()}
+               for _ in range(2 * cfg.n_action_steps + 1)]
     eager.reset()
     compiled.reset()
-    noise = torch.zeros(2, eager.config.horizon, 4)
-    torch.testing.assert_close(compiled.select_action(step, noise=noise), eager.select_action(step, noise=noise),
-                               atol=1e-5, rtol=1e-5)
+    for t, step in enumerate(episode):
+        noise = torch.randn(2, cfg.horizon, 4, generator=torch.Generator().manual_seed(t))
+        torch.testing.assert_close(compiled.select_action(step, noise=noise), eager.select_action(step, noise=noise),
+                                   atol=1e-5, rtol=1e-5)
+    compiled.reset()
     with pytest.raises(ValueError, match="`noise` must have shape"):
         compiled.predict_action_chunk(make_batch(eager.config, batch_size=2, with_action=False),
                                       noise=torch.zeros(1, 3, 4))

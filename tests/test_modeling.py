@@ -141,6 +141,44 @@ def test_select_action_uses_queues_like_lerobots_diffusion_policy():
     assert calls == [1]
 
 
+def _episode(cfg, n_steps: int, batch_size: int = 2, seed: int = 0) -> list[dict]:
+    """n_steps distinct single-step observations: pointcloud (B, N, 3), state (B, S)."""
+    g = torch.Generator().manual_seed(seed)
+    return [{k: torch.rand(batch_size, *ft.shape, generator=g) * 2 - 1 for k, ft in cfg.input_features.items()}
+            for _ in range(n_steps)]
+
+
+@pytest.mark.parametrize("n_obs_steps,n_action_steps,state_dim", [(2, 8, 9), (3, 5, 9), (2, 1, 9), (1, 8, 9),
+                                                                  (2, 8, None)])
+def test_history_encoded_as_it_arrives_gives_the_whole_history_actions(n_obs_steps, n_action_steps, state_dim):
+    """select_action encodes each observation the next chunk uses when it arrives and reuses it: the actions are
+    those of the whole history encoded in the chunk step, and each used observation is encoded once."""
+    horizon = 16
+    cfg = make_config(n_obs_steps=n_obs_steps, n_action_steps=n_action_steps, horizon=horizon, state_dim=state_dim)
+    torch.manual_seed(0)
+    policy = PocketDP3Policy(cfg).eval()
+    reference = PocketDP3Policy(cfg).eval()
+    reference.load_state_dict(policy.state_dict())
+    obs = _episode(cfg, 3 * n_action_steps + 1)
+    noises = [torch.randn(2, horizon, 4, generator=torch.Generator().manual_seed(10 + i)) for i in range(4)]
+    clouds = []
+    policy.inference_model.obs_encoder.pointcloud.register_forward_hook(lambda m, a, o: clouds.append(len(a[0])))
+    policy.reset()
+    got, want, chunk = [], [], -1
+    for t, o in enumerate(obs):
+        if t % n_action_steps == 0:
+            chunk += 1
+            history = [obs[max(i, 0)] for i in range(t - n_obs_steps + 1, t + 1)]  # the first one repeated
+            batch = {k: torch.stack([h[k] for h in history], dim=1) for k in o}
+            want.append(reference.predict_action_chunk(batch, noise=noises[chunk]))
+        got.append(policy.select_action(o, noise=noises[chunk]))
+    want = torch.cat(want, dim=1)[:, : len(obs)]
+    torch.testing.assert_close(torch.stack(got, dim=1), want, atol=1e-6, rtol=1e-5)
+    # each observation a chunk uses is encoded once (the first one once, though repeated in the history)
+    used = {max(i, 0) for c in range(0, len(obs), n_action_steps) for i in range(c - n_obs_steps + 1, c + 1)}
+    assert clouds == [2] * len(used)
+
+
 def test_inference_steps_can_change_without_retraining():
     policy = make_policy().eval()
     batch = make_batch(policy.config)

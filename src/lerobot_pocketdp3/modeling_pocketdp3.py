@@ -19,7 +19,6 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
@@ -169,12 +168,16 @@ class ObservationEncoder(nn.Module):
 
     def forward(self, pointcloud: Tensor, state: Tensor | None) -> Tensor:
         b, t = pointcloud.shape[:2]
-        points = einops.rearrange(pointcloud[..., : self.point_channels], "b t n c -> (b t) n c")
-        features = [self.pointcloud(points)]  # (B*T, E)
+        steps = self.encode_steps(einops.rearrange(pointcloud, "b t n c -> (b t) n c"),
+                                  einops.rearrange(state, "b t s -> (b t) s") if self.state is not None else None)
+        return einops.rearrange(steps, "(b t) d -> b (t d)", b=b, t=t)
+
+    def encode_steps(self, pointcloud: Tensor, state: Tensor | None) -> Tensor:
+        """Observation steps one by one: pointcloud (K, N, C), state (K, S) -> (K, E + S'), one row per step."""
+        features = [self.pointcloud(pointcloud[..., : self.point_channels])]  # (K, E)
         if self.state is not None:
-            features.append(self.state(einops.rearrange(state, "b t s -> (b t) s")))
-        cond = torch.cat(features, dim=-1)  # (B*T, E + S')
-        return einops.rearrange(cond, "(b t) d -> b (t d)", b=b, t=t)
+            features.append(self.state(state))  # (K, S')
+        return torch.cat(features, dim=-1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -440,6 +443,19 @@ class PocketDP3Model(nn.Module):
         pointcloud (B, T, N, C), state (B, T, S), noise (B, H, A) -> normalised actions (B, H, A)."""
         return self.denoise_from(self.obs_encoder(pointcloud, state), noise, steps)
 
+    def encode_frame(self, pointcloud: Tensor, state: Tensor | None) -> Tensor:
+        """One observation step's part of the condition: pointcloud (B, N, C), state (B, S) -> (B, D)."""
+        return self.obs_encoder.encode_steps(pointcloud, state)
+
+    def act_with_history(self, history: Tensor, pointcloud: Tensor, state: Tensor | None, noise: Tensor,
+                         steps: list[DDIMStep]) -> tuple[Tensor, Tensor]:
+        """The chunk step of a running episode, whose earlier steps were encoded as they arrived: their features
+        history (B, (T-1) * D), the newest step pointcloud (B, N, C), state (B, S), noise (B, H, A) -> normalised
+        actions (B, H, A) and the newest step's feature (B, D), for the next chunks. The same condition as `act` on
+        the T steps: steps are encoded independently."""
+        feature = self.encode_frame(pointcloud, state)  # (B, D)
+        return self.denoise_from(torch.cat([history, feature], dim=-1), noise, steps), feature
+
 
 # --------------------------------------------------------------------------------------------------
 # Input checks
@@ -518,6 +534,17 @@ def check_action(batch: dict[str, Tensor], config: PocketDP3Config, check_finite
 # --------------------------------------------------------------------------------------------------
 
 
+class _Frame:
+    """One observation step of the running episode's history: pointcloud (B, N, C), state (B, S) or None, and
+    once computed its feature (B, D), the step's part of the condition."""
+
+    __slots__ = ("pointcloud", "state", "feature")
+
+    def __init__(self, pointcloud: Tensor, state: Tensor | None):
+        self.pointcloud, self.state = pointcloud, state
+        self.feature: Tensor | None = None
+
+
 class PocketDP3Policy(PreTrainedPolicy):
     """PocketDP3 (pocket-scale 3D diffusion policy) as a LeRobot policy."""
 
@@ -550,9 +577,11 @@ class PocketDP3Policy(PreTrainedPolicy):
         # Training forward calls so far (the step whose noise is drawn next), restored from `ema_step` on load.
         self._train_step_host: int | None = None
         self._noise_generators: dict[torch.device, torch.Generator] = {}
-        self._compiled: dict[int, Callable] = {}  # inference_backend="compile": per model, `act` compiled
+        # inference_backend="compile": per (model, method name), the method compiled
+        self._compiled: dict[tuple[int, str], Callable] = {}
         self.register_load_state_dict_post_hook(_forget_host_counters)
         self._queues: dict[str, deque] = {}
+        self._frames: deque[_Frame] = deque()
         self.reset()
 
     # ---- LeRobot hooks -------------------------------------------------------------------------
@@ -561,13 +590,9 @@ class PocketDP3Policy(PreTrainedPolicy):
         return self.model.parameters()
 
     def reset(self):
-        """Clears the observation and action queues; call on env.reset()."""
-        self._queues = {
-            OBS_POINTCLOUD: deque(maxlen=self.config.n_obs_steps),
-            ACTION: deque(maxlen=self.config.n_action_steps),
-        }
-        if self.config.robot_state_feature is not None:
-            self._queues[OBS_STATE] = deque(maxlen=self.config.n_obs_steps)
+        """Clears the observation history and the action queue; call on env.reset()."""
+        self._queues = {ACTION: deque(maxlen=self.config.n_action_steps)}
+        self._frames = deque(maxlen=self.config.n_obs_steps)
 
     def ema_decay(self, step: int) -> float:
         """EMA decay after `step` updates: 0 for the first one (copy), then 1 - (1 + k)^-power, capped."""
@@ -637,51 +662,93 @@ class PocketDP3Policy(PreTrainedPolicy):
                              generator: torch.Generator | None = None) -> Tensor:
         """Samples `n_action_steps` normalised actions (B, n_action_steps, A).
 
-        With observation queues filled by `select_action` the queued history is used; otherwise the
+        With an observation history filled by `select_action` the history is used; otherwise the
         batch must hold pointcloud (B, T, N, C) and state (B, T, S). `noise` (B, horizon, A) pins the
         initial sample.
         """
-        if any(len(self._queues[k]) > 0 for k in self._queues if k != ACTION):
-            batch = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._queues if k != ACTION}
-        else:
-            check_observation(batch, self.config, step_dims=2)
+        if self._frames:
+            return self._chunk_from_history(noise, generator)
+        check_observation(batch, self.config, step_dims=2)
         model = self.inference_model
         if self.config.inference_backend == "compile":
-            actions = self._act_compiled(model, batch, noise, generator)
+            noise = self._initial_noise(batch[OBS_POINTCLOUD], noise, generator)
+            actions = self._run_compiled(model, "act", batch[OBS_POINTCLOUD], batch.get(OBS_STATE), noise,
+                                         ddim_steps(self.noise_scheduler, self.config.num_inference_steps))
         else:
             cond = model.encode(batch)
             actions = model.sample(cond, self.noise_scheduler, self.config.num_inference_steps,
                                    noise=noise, generator=generator)
+        return self._executed_part(actions)
+
+    def _executed_part(self, actions: Tensor) -> Tensor:
+        """(B, horizon, A) -> the `n_action_steps` actions from the current step on, (B, n_action_steps, A)."""
         start = self.config.n_obs_steps - 1
         # float32 out even under autocast (lerobot-eval with use_amp): envs take numpy float actions.
         return actions[:, start : start + self.config.n_action_steps].float()
 
-    def _act_compiled(self, model: PocketDP3Model, batch: dict[str, Tensor], noise: Tensor | None,
-                      generator: torch.Generator | None) -> Tensor:
-        """`PocketDP3Model.act` through torch.compile (Inductor): compiled on the first call for each input shape,
-        dtype and device, then one fused program per call. The initial noise is drawn here, in float32 as the
-        eager path draws it for a float32 condition, so the same noise gives the same actions (to float
-        rounding: tests/test_compile_backend.py).
+    def _chunk_from_history(self, noise: Tensor | None, generator: torch.Generator | None) -> Tensor:
+        """A chunk from the history kept by `select_action`: the earlier steps' features are reused (encoded as
+        they arrived, or here if not yet), so the call encodes the newest point cloud only."""
+        frames = list(self._frames)
+        newest, earlier = frames[-1], frames[:-1]
+        model = self.inference_model
+        self._encode_frames(model, earlier)
+        steps = ddim_steps(self.noise_scheduler, self.config.num_inference_steps)
+        if self.config.inference_backend == "compile":
+            noise = self._initial_noise(newest.pointcloud, noise, generator)
+            if earlier:
+                history = torch.cat([f.feature for f in earlier], dim=-1)  # (B, (T-1) * D)
+                actions, newest.feature = self._run_compiled(model, "act_with_history", history, newest.pointcloud,
+                                                             newest.state, noise, steps)
+            else:  # n_obs_steps == 1
+                state = newest.state.unsqueeze(1) if newest.state is not None else None
+                actions = self._run_compiled(model, "act", newest.pointcloud.unsqueeze(1), state, noise, steps)
+        else:
+            if newest.feature is None:
+                newest.feature = model.encode_frame(newest.pointcloud, newest.state)
+            cond = torch.cat([f.feature for f in frames], dim=-1)  # (B, T * D)
+            actions = model.sample(cond, self.noise_scheduler, self.config.num_inference_steps,
+                                   noise=noise, generator=generator)
+        return self._executed_part(actions)
+
+    @torch.inference_mode()
+    def _encode_frames(self, model: PocketDP3Model, frames: list[_Frame]) -> None:
+        """Computes the features of the frames that have none yet (a frame repeated in the history, once)."""
+        for frame in frames:
+            if frame.feature is None:
+                if self.config.inference_backend == "compile":
+                    frame.feature = self._run_compiled(model, "encode_frame", frame.pointcloud, frame.state)
+                else:
+                    frame.feature = model.encode_frame(frame.pointcloud, frame.state)
+
+    def _initial_noise(self, pointcloud: Tensor, noise: Tensor | None, generator: torch.Generator | None) -> Tensor:
+        """The initial sample (B, horizon, A) for a compiled call, drawn in float32 as the eager path draws it for a
+        float32 condition, so the same noise or generator gives the same actions."""
+        shape = (pointcloud.shape[0], self.config.horizon, self.config.action_feature.shape[0])
+        if noise is None:
+            return torch.randn(shape, device=pointcloud.device, generator=generator)
+        if tuple(noise.shape) != shape:
+            raise ValueError(f"`noise` must have shape {shape} (B, horizon, action dim), got {tuple(noise.shape)}")
+        return noise.to(pointcloud.device, torch.float32)
+
+    def _run_compiled(self, model: PocketDP3Model, name: str, *args) -> Tensor:
+        """`model.<name>` (`act`, `act_with_history` or `encode_frame`) through torch.compile (Inductor), compiled
+        on its first call for each input shape, dtype and device, then one fused program per call. The same
+        inputs give the eager path's values to float rounding (tests/test_compile_backend.py).
 
         Inductor's C++ wrapper (``cpp_wrapper``) launches the program's kernels and matrix calls from C++ instead of
         a generated Python function: 0.78x the Python wrapper's time per call here, the same compile time. The
         weights are inputs of the program, not constants, so an optimizer step or `load_state_dict` is seen by the
         next call (Inductor's weight freezing, which would make them constants, gave no measurable gain)."""
-        pointcloud, state = batch[OBS_POINTCLOUD], batch.get(OBS_STATE)
-        shape = (pointcloud.shape[0], self.config.horizon, self.config.action_feature.shape[0])
-        if noise is None:
-            noise = torch.randn(shape, device=pointcloud.device, generator=generator)
-        elif tuple(noise.shape) != shape:
-            raise ValueError(f"`noise` must have shape {shape} (B, horizon, action dim), got {tuple(noise.shape)}")
-        compiled = self._compiled.get(id(model))
+        compiled = self._compiled.get((id(model), name))
         if compiled is None:
-            compiled = self._compiled[id(model)] = torch.compile(model.act, dynamic=False,
-                                                                      options={"cpp_wrapper": True})
-        steps = ddim_steps(self.noise_scheduler, self.config.num_inference_steps)
+            compiled = self._compiled[(id(model), name)] = torch.compile(getattr(model, name), dynamic=False,
+                                                                         options={"cpp_wrapper": True})
         try:
-            return compiled(pointcloud, state, noise.to(pointcloud.device, torch.float32), steps)
+            return compiled(*args)
         except torch._dynamo.exc.BackendCompilerFailed as e:  # e.g. no C++ compiler on a CPU, no Triton on a GPU
-            raise RuntimeError(f"inference_backend='compile' could not compile for {pointcloud.device.type} "
+            device = args[0].device.type
+            raise RuntimeError(f"inference_backend='compile' could not compile for {device} "
                                f"({type(e.inner_exception).__name__}: {e.inner_exception}); it needs a C++ compiler "
                                "on a CPU or Triton on a GPU. Use --policy.inference_backend=eager instead.") from e
 
@@ -691,15 +758,24 @@ class PocketDP3Policy(PreTrainedPolicy):
         """One action (B, A) from a single-step observation: pointcloud (B, N, C), state (B, S).
 
         Keeps the last `n_obs_steps` observations (the first one repeated at the start of an episode)
-        and samples a new chunk of `n_action_steps` actions whenever the action queue runs empty.
+        and samples a new chunk of `n_action_steps` actions whenever the action queue runs empty. A step whose
+        observation the next chunk will use (one of the last `n_obs_steps - 1` before it) encodes it as it
+        arrives, so the chunk step encodes only its own point cloud: the same work per chunk, spread over the
+        steps, and the same actions (to float rounding) as encoding the whole history in the chunk step.
         """
         check_observation(batch, self.config, step_dims=1)
-        batch = {k: v for k, v in batch.items() if k in self._queues and k != ACTION}
-        self._queues = populate_queues(self._queues, batch)
-        if len(self._queues[ACTION]) == 0:
-            actions = self.predict_action_chunk(batch, noise=noise, generator=generator)  # (B, n, A)
-            self._queues[ACTION].extend(actions.transpose(0, 1))
-        return self._queues[ACTION].popleft()
+        state = batch[OBS_STATE] if self.config.robot_state_feature is not None else None
+        frame = _Frame(batch[OBS_POINTCLOUD], state)
+        if not self._frames:  # the first observation of an episode fills the history
+            self._frames.extend([frame] * self.config.n_obs_steps)
+        else:
+            self._frames.append(frame)
+        actions = self._queues[ACTION]
+        if not actions:
+            actions.extend(self.predict_action_chunk(batch, noise=noise, generator=generator).transpose(0, 1))
+        elif len(actions) < self.config.n_obs_steps:  # this observation is in the next chunk's history
+            self._encode_frames(self.inference_model, [frame])
+        return actions.popleft()
 
     # ---- Checkpoints -----------------------------------------------------------------------------
 
