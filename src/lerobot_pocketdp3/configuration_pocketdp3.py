@@ -72,8 +72,9 @@ class PocketDP3Config(PreTrainedConfig):
         num_train_timesteps: Number of diffusion steps of the forward process.
         num_inference_steps: Number of DDIM steps at inference; can be changed on a trained policy.
         inference_backend: "eager" (default) runs inference op by op. "compile" runs the observation-to-actions
-            path (encoder, condition, DDIM steps) as one torch.compile (Inductor) program, compiled on the first
-            call for each batch shape (about a minute on a 2-core CPU; a C++ compiler on a CPU, Triton on a GPU),
+            path (encoder, condition, DDIM steps) as torch.compile (Inductor, C++ wrapper) programs: in an episode,
+            one that encodes an observation as it arrives and one for the chunk step; each is compiled on its first
+            call for each batch shape (20-30 s each on a 2-core CPU; a C++ compiler on a CPU, Triton on a GPU),
             then faster per call (benchmarks/speed.py, README "Speed"). The same noise gives the same actions to
             float rounding. Can be changed on a trained policy (`--policy.inference_backend=compile`).
         beta_schedule: diffusers beta schedule name.
