@@ -4,9 +4,10 @@
 point-cloud module and the MetaWorld env's render / point-cloud methods); "new" is the package as it is.
 Three parts, each interleaved over rounds so that load drift hits both alike:
 
-1. **Training**: samples/s of one step (loss forward + backward + AdamW step) under bf16 autocast, at batch 64 and
-   128, PocketDP3-tiny on synthetic normalised MetaWorld-shaped batches; also the new code with the dense
-   backward (``pointnet_winners_backward=False``), to show what the winners-only backward gives alone.
+1. **Training**: samples/s of one step (loss forward + backward + AdamW step, the optimizer built as lerobot-train
+   builds it) under bf16 autocast, at batch 64 and 128, PocketDP3-tiny on synthetic normalised MetaWorld-shaped
+   batches; also the new code with the dense backward (``pointnet_winners_backward=False``) and with torch's
+   looped AdamW (``optimizer_fused=False``), to show what each gives alone.
 2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
    and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages;
    plus the new code with ``fps_search_height=4`` (the FPS search on a height-4 KD-tree from today's start
@@ -80,9 +81,12 @@ def bench_training(device, batch_sizes, rounds: int, per_round: int, warmup: int
         old, new = _pair("tiny", device)
         dense = copy.deepcopy(new)
         dense.model.obs_encoder.pointcloud.winners_backward = False
-        impls = {"today": old, "new": new, "new, dense backward": dense}
-        opts = {k: torch.optim.AdamW(p.model.parameters(), lr=1e-4, betas=(0.95, 0.999), eps=1e-8,
-                                     weight_decay=1e-8) for k, p in impls.items()}
+        looped = copy.deepcopy(new)
+        looped.config.optimizer_fused = False
+        impls = {"today": old, "new": new, "new, dense backward": dense, "new, looped AdamW": looped}
+        # as lerobot-train builds it: its AdamW preset on get_optim_params (the new policy's parameter group asks
+        # for the fused kernel; today's gives the plain parameters, torch's looped AdamW on a CPU)
+        opts = {k: p.config.get_optimizer_preset().build(p.get_optim_params()) for k, p in impls.items()}
         for p in impls.values():
             p.train()
         batch = synthetic_batch(bs, device)

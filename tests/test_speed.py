@@ -131,6 +131,33 @@ def test_sync_free_per_channel_winners_give_the_dense_gradients(monkeypatch, n_p
         torch.testing.assert_close(grads_new[name], g, rtol=1e-5, atol=1e-7, msg=name)
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_fused_adamw_gives_the_looped_update(precision):
+    """The optimizer lerobot-train builds (its AdamW preset on get_optim_params): the fused kernel by default, and
+    its updates are those of torch's looped AdamW (what today's plain parameters get) to float rounding."""
+    import copy
+
+    new, old = _policies()
+    looped = copy.deepcopy(new)
+    looped.config.optimizer_fused = False
+    opts = [p.config.get_optimizer_preset().build(p.get_optim_params()) for p in (new, looped, old)]
+    assert opts[0].param_groups[0]["fused"] is True
+    assert not opts[1].param_groups[0]["fused"] and not opts[2].param_groups[0]["fused"]
+    start = [p.detach().clone() for p in new.model.parameters()]
+    batch = make_batch(new.config, batch_size=8)
+    for step in range(3):
+        for policy, opt in zip((new, looped), opts[:2], strict=True):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+                loss, _ = policy.forward(batch, generator=torch.Generator().manual_seed(step))
+            loss.backward()
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+    for a, b in zip(new.model.parameters(), looped.model.parameters(), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+    moved = sum(int(not torch.equal(a, s0)) for a, s0 in zip(new.model.parameters(), start, strict=True))
+    assert moved == len(start)  # every tensor was updated: the comparison above can fail
+
+
 @pytest.mark.parametrize("prediction_type", ["sample", "epsilon"])
 @pytest.mark.parametrize("clip_sample", [True, False])
 @pytest.mark.parametrize("steps", [1, 2, 10])

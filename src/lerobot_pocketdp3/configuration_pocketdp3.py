@@ -94,6 +94,10 @@ class PocketDP3Config(PreTrainedConfig):
         optimizer_betas: AdamW betas.
         optimizer_eps: AdamW epsilon.
         optimizer_weight_decay: AdamW weight decay (1e-8 on Adroit and MetaWorld, 1e-6 on RoboTwin).
+        optimizer_fused: Run AdamW as torch's fused kernel (one kernel over all parameters instead of a loop over the
+            parameter tensors): the same update to float rounding (tests/test_speed.py), 0.07x the looped step's
+            time on this CPU, about 10% of a training step at batch 64 (benchmarks/speed.py). lerobot-train's stock
+            AdamW gets it through the parameter group that `get_optim_params` returns. False: torch's default.
         scheduler_name: diffusers learning-rate schedule name.
         scheduler_warmup_steps: Learning-rate warm-up steps.
         optimizer_grad_clip_norm: Gradient-norm clipping threshold that lerobot-train applies (0 disables it).
@@ -186,6 +190,7 @@ class PocketDP3Config(PreTrainedConfig):
     scheduler_name: str = "cosine"
     scheduler_warmup_steps: int = 500
     optimizer_grad_clip_norm: float = 10.0
+    optimizer_fused: bool = True
 
     # Input checks.
     check_finite_every_step: bool = False

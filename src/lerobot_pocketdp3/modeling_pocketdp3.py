@@ -586,8 +586,13 @@ class PocketDP3Policy(PreTrainedPolicy):
 
     # ---- LeRobot hooks -------------------------------------------------------------------------
 
-    def get_optim_params(self):
-        return self.model.parameters()
+    def get_optim_params(self) -> list[dict]:
+        """The trained model's parameters (not the EMA copy) as one parameter group; with `optimizer_fused` the
+        group asks torch's Adam/AdamW for its fused kernel (torch reads `fused` per group)."""
+        group: dict = {"params": list(self.model.parameters())}
+        if self.config.optimizer_fused:
+            group["fused"] = True
+        return [group]
 
     def reset(self):
         """Clears the observation history and the action queue; call on env.reset()."""
