@@ -11,7 +11,9 @@ Three parts, each interleaved over rounds so that load drift hits both alike:
 2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
    and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages;
    plus the new code with ``fps_search_height=4`` (the FPS search on a height-4 KD-tree from today's start
-   point: the same points here, where no two candidates tie; an option).
+   point: the same points here, where no two candidates tie; an option);
+   and, as ``select_action`` runs a chunk step, the newest observation only encoded in the call, the previous
+   one's feature kept from the call before (a policy with ``n_action_steps=1``, so that every call samples).
 3. **Evaluation**: lerobot-eval's own ``eval_policy`` on a synchronous vector env of 20 MetaWorld assembly-v3
    envs (evaluation scenes, seeds 1000-1019), an untrained tiny policy so that every episode runs its 200 steps,
    under bf16 autocast as lerobot-eval runs a ``use_amp`` checkpoint (and the new code in fp32, as
@@ -128,12 +130,15 @@ class LatencyRunner:
     """One implementation's batch-1 calls: model only and end to end (depth -> actions), with stages."""
 
     def __init__(self, name: str, baseline: str, policy, fused: bool, pipe, depth, stats, device,
-                 amp: bool = False):
+                 amp: bool = False, via_select: bool = False):
         from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
 
         self.name, self.baseline, self.policy, self.fused, self.pipe, self.depth, self.device = \
             name, baseline, policy.eval(), fused, pipe, depth, device
         self.amp = amp
+        # via_select: every call goes through select_action with n_action_steps=1, so each is a chunk step whose
+        # previous observation was encoded in the call before (what select_action keeps), not the stacked batch
+        self.via_select = via_select
         self.pre, self.post = make_pocketdp3_pre_post_processors(policy.config, dataset_stats=stats)
         self.state = torch.from_numpy(np.linspace(-0.3, 0.6, 9).astype(np.float32))
         first = self.pre({OBS_POINTCLOUD: pipe(depth), OBS_STATE: self.state})
@@ -146,7 +151,10 @@ class LatencyRunner:
     def model_only(self) -> dict[str, float]:
         sw = Stopwatch(self.device)
         with self.autocast():
-            self.policy.predict_action_chunk(self.model_batch)
+            if self.via_select:
+                self.policy.select_action(self.prev)
+            else:
+                self.policy.predict_action_chunk(self.model_batch)
         sw.lap("total", synchronize=True)
         return sw.stages
 
@@ -167,11 +175,12 @@ class LatencyRunner:
                                                        box=self.pipe.box, h=self.pipe.fps_tree_height)
         sw.lap("FPS")
         obs = self.pre({OBS_POINTCLOUD: cloud, OBS_STATE: self.state})
-        batch = {k: torch.stack([self.prev[k], obs[k]], dim=1) for k in (OBS_POINTCLOUD, OBS_STATE)}
-        self.prev = obs
+        if not self.via_select:
+            batch = {k: torch.stack([self.prev[k], obs[k]], dim=1) for k in (OBS_POINTCLOUD, OBS_STATE)}
+            self.prev = obs
         sw.lap("normalise", synchronize=True)
         with self.autocast():
-            chunk = self.policy.predict_action_chunk(batch)
+            chunk = self.policy.select_action(obs) if self.via_select else self.policy.predict_action_chunk(batch)
         sw.lap("sampling", synchronize=True)
         self.post(chunk).numpy()
         sw.lap("unnormalise")
@@ -231,6 +240,12 @@ def bench_latency(device, n_calls: int, n_warmup: int, rounds: int) -> tuple[lis
                                          copy.deepcopy(new), True, fast_fps, depth, stats, device))
             runners.append(LatencyRunner(f"new, {variant}, compiled, FPS search height 4 (same start)", base,
                                          _compiled(new), True, fast_fps, depth, stats, device))
+            _, step1 = _pair(variant, device, n_action_steps=1)
+            for name, policy in ((f"new, {variant}, previous observation encoded", step1),
+                                 (f"new, {variant}, compiled, FPS search height 4, previous observation encoded",
+                                  _compiled(step1))):
+                runners.append(LatencyRunner(name, base, policy, True, fast_fps if "compiled" in name else pipe,
+                                             depth, stats, device, via_select=True))
             amp = f"today, {variant}, bf16 autocast"  # as lerobot-eval runs a use_amp checkpoint
             runners.append(LatencyRunner(amp, amp, copy.deepcopy(old), False, pipe, depth, stats, device, amp=True))
             runners.append(LatencyRunner(f"new, {variant}, bf16 autocast", amp, copy.deepcopy(new), True, pipe,
