@@ -37,13 +37,13 @@ from typing import Any  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
-from gymnasium import spaces  # noqa: E402
 from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.envs.configs import EnvConfig  # noqa: E402
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
 
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
 from lerobot_pocketdp3.envs.adroit_tasks import AdroitTask, get_task  # noqa: E402
+from lerobot_pocketdp3.envs.base import PointCloudSimEnv  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld import (  # noqa: E402
     _FAST_RENDER_OFF_FLAGS,
     RenderingUnavailableError,
@@ -195,7 +195,7 @@ class _AdroitSimulation:
         self.env.close()
 
 
-class AdroitPointCloudEnv(gym.Env):
+class AdroitPointCloudEnv(PointCloudSimEnv):
     """One Adroit task with DP3 observations (see the module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
@@ -217,53 +217,15 @@ class AdroitPointCloudEnv(gym.Env):
         super().__init__()
         self.row = get_task(task)
         require_gymnasium_robotics()
-        scene_seed(0, scene_stream)  # validates the stream name
-        for name, value in (("n_points", n_points), ("image_size", image_size)):
-            if value <= 0:
-                raise ValueError(f"{name} must be positive, got {value}")
-        episode_length = self.row.episode_length if episode_length is None else episode_length
-        if episode_length <= 0:
-            raise ValueError(f"episode_length must be positive, got {episode_length}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         self.task = self.row.name
         self.task_description = f"adroit-{self.row.name}"
-        self.n_points = n_points
-        self.image_size = image_size
-        self.episode_length = episode_length
-        self._max_episode_steps = episode_length  # read by lerobot-eval
-        self.use_pixels = use_pixels
-        self.fast_render = fast_render
-        self.render_mode = render_mode
-        self.scene_stream = scene_stream
-        self.action_dim = self.row.action_dim
+        self._setup(n_points=n_points, image_size=image_size,
+                    episode_length=self.row.episode_length if episode_length is None else episode_length,
+                    use_pixels=use_pixels, fast_render=fast_render, render_mode=render_mode,
+                    scene_stream=scene_stream, state_dim=STATE_DIM, action_dim=self.row.action_dim)
 
-        obs = {
-            "pointcloud": spaces.Box(-np.inf, np.inf, shape=(n_points, 3), dtype=np.float32),
-            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float32),
-        }
-        if use_pixels:
-            obs["pixels"] = spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
-        self.observation_space = spaces.Dict(obs)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.action_dim,), dtype=np.float32)
-
-        self._sim: _AdroitSimulation | None = None
-        self._raw_obs: np.ndarray | None = None
-        self._last_rgb: np.ndarray | None = None
-        self._steps = 0
-        self._success_steps = 0
-        self._needs_reset = True
-
-    # -- pickling: the simulator is rebuilt lazily in the new process ------------------------------
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state.update(_sim=None, _raw_obs=None, _last_rgb=None, _needs_reset=True)
-        return state
-
-    def _ensure_sim(self) -> _AdroitSimulation:
-        if self._sim is None:
-            self._sim = _AdroitSimulation(self.row, self.n_points, self.image_size, self.fast_render)
-        return self._sim
+    def _make_sim(self) -> _AdroitSimulation:
+        return _AdroitSimulation(self.row, self.n_points, self.image_size, self.fast_render)
 
     def _observe(self) -> dict[str, np.ndarray]:
         sim = self._ensure_sim()
@@ -288,14 +250,7 @@ class AdroitPointCloudEnv(gym.Env):
         return self._observe(), {"is_success": False, "success_steps": 0}
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        if self._needs_reset or self._sim is None:
-            raise RuntimeError(f"adroit-{self.task}: call reset() before step() (and after an episode ends)")
-        act = np.asarray(action, dtype=np.float64).reshape(-1)
-        if act.shape != (self.action_dim,):
-            raise ValueError(f"action must have shape ({self.action_dim},), got {np.shape(action)}")
-        if not np.all(np.isfinite(act)):
-            raise ValueError(f"action must be finite, got {act.tolist()}")
-        act = np.clip(act, -1.0, 1.0)
+        act = self._checked_action(action)
         reward = 0.0
         goal = False
         for _ in range(self.row.action_repeat):
@@ -311,21 +266,8 @@ class AdroitPointCloudEnv(gym.Env):
         info = {"is_success": goal and truncated, "goal_achieved": goal, "success_steps": self._success_steps}
         return self._observe(), reward, False, truncated, info
 
-    def render(self) -> np.ndarray:
-        """The current RGB frame, (H, W, 3) uint8 (rendered on demand when ``use_pixels`` is off)."""
-        if self._last_rgb is not None:
-            return self._last_rgb
-        rgb, _ = self._ensure_sim().render(rgb=True, depth=False)
-        return rgb
-
-    # -- for the expert (demo collection) ----------------------------------------------------------
-    @property
-    def expert_observation(self) -> np.ndarray:
-        """gymnasium-robotics' own observation vector (door 39, hammer 46, pen 45), as the DAPG expert reads it."""
-        if self._raw_obs is None:
-            raise RuntimeError(f"adroit-{self.task}: call reset() first")
-        return self._raw_obs
-
+    # -- for the expert (demo collection); `expert_observation` is gymnasium-robotics' own observation vector ---
+    # (door 39, hammer 46, pen 45), as the DAPG expert reads it
     def make_expert(self) -> Any:
         """The task's DAPG expert (deterministic: mean action, clipped), loaded without pickle."""
         from lerobot_pocketdp3.experts import ADROIT_EXPERT_DIR, load_dapg_expert
@@ -355,11 +297,6 @@ class AdroitPointCloudEnv(gym.Env):
         if not include_image:
             del features[OBS_IMAGE]
         return features
-
-    def close(self) -> None:
-        if self._sim is not None:
-            self._sim.close()
-            self._sim = None
 
 
 @dataclass(frozen=True)

@@ -43,8 +43,9 @@ from lerobot.envs.configs import EnvConfig  # noqa: E402
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
 
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
+from lerobot_pocketdp3.envs.base import PointCloudSimEnv  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task  # noqa: E402
-from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, scene_seed, simulator_seed  # noqa: E402
+from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, simulator_seed  # noqa: E402
 from lerobot_pocketdp3.envs.vector import make_vector_envs  # noqa: E402
 from lerobot_pocketdp3.pointcloud import (  # noqa: E402
     DEFAULT_MIN_POINTS,
@@ -223,7 +224,7 @@ class _Simulation:
         self.env.close()
 
 
-class MetaWorldPointCloudEnv(gym.Env):
+class MetaWorldPointCloudEnv(PointCloudSimEnv):
     """One MetaWorld v3 task with DP3 observations (see the module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
@@ -246,60 +247,26 @@ class MetaWorldPointCloudEnv(gym.Env):
     ) -> None:
         super().__init__()
         self.row = get_task(task)
-        scene_seed(0, scene_stream)  # validates the stream name
-        for name, value in (("n_points", n_points), ("image_size", image_size)):
-            if value <= 0:
-                raise ValueError(f"{name} must be positive, got {value}")
-        if episode_length <= 0:
-            raise ValueError(f"episode_length must be positive, got {episode_length}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         self.task = self.row.name
         self.task_description = self.row.name
-        self.n_points = n_points
-        self.image_size = image_size
-        self.episode_length = episode_length
-        self._max_episode_steps = episode_length  # read by lerobot-eval
-        self.use_pixels = use_pixels
+        self._setup(n_points=n_points, image_size=image_size, episode_length=episode_length, use_pixels=use_pixels,
+                    fast_render=fast_render, render_mode=render_mode, scene_stream=scene_stream,
+                    state_dim=STATE_DIM, action_dim=ACTION_DIM)
         self.terminate_on_success = terminate_on_success
-        self.fast_render = fast_render
-        self.render_mode = render_mode
-        self.scene_stream = scene_stream
         self.use_depth = use_depth
         self.depth_size = (depth_height, depth_width) if use_depth else None
         if use_depth and (depth_height <= 0 or depth_width <= 0):
             raise ValueError(f"depth image size must be positive, got {depth_height} x {depth_width}")
-
-        obs = {
-            "pointcloud": spaces.Box(-np.inf, np.inf, shape=(n_points, 3), dtype=np.float32),
-            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float32),
-        }
-        if use_depth:
+        if use_depth:  # the depth frame in place of the point cloud
+            obs = dict(self.observation_space.spaces)
             del obs["pointcloud"]
-            obs["depth"] = spaces.Box(0.0, np.inf, shape=(depth_height, depth_width, 1), dtype=np.float32)
-        if use_pixels:
-            obs["pixels"] = spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
-        self.observation_space = spaces.Dict(obs)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+            obs = {"agent_pos": obs.pop("agent_pos"),
+                   "depth": spaces.Box(0.0, np.inf, shape=(depth_height, depth_width, 1), dtype=np.float32), **obs}
+            self.observation_space = spaces.Dict(obs)
 
-        self._sim: _Simulation | None = None
-        self._raw_obs: np.ndarray | None = None
-        self._last_rgb: np.ndarray | None = None
-        self._steps = 0
-        self._success_steps = 0
-        self._needs_reset = True
-
-    # -- pickling: the simulator is rebuilt lazily in the new process ------------------------------
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state.update(_sim=None, _raw_obs=None, _last_rgb=None, _needs_reset=True)
-        return state
-
-    def _ensure_sim(self) -> _Simulation:
-        if self._sim is None:
-            self._sim = _Simulation(self.row, self.n_points, self.image_size, self.use_pixels, self.fast_render,
-                                    self.depth_size)
-        return self._sim
+    def _make_sim(self) -> _Simulation:
+        return _Simulation(self.row, self.n_points, self.image_size, self.use_pixels, self.fast_render,
+                           self.depth_size)
 
     def _observe(self) -> dict[str, np.ndarray]:
         sim = self._ensure_sim()
@@ -329,18 +296,10 @@ class MetaWorldPointCloudEnv(gym.Env):
         return self._observe(), {"is_success": False, "success_steps": 0}
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        if self._needs_reset or self._sim is None:
-            raise RuntimeError(f"{self.task}: call reset() before step() (and after an episode ends)")
-        act = np.asarray(action, dtype=np.float64).reshape(-1)
-        if act.shape != (ACTION_DIM,):
-            raise ValueError(
-                f"{self.task}: action must have shape ({ACTION_DIM},), got {np.shape(action)}: a policy trained on a "
-                f"dataset whose action dimension is not {ACTION_DIM} cannot act in this env; train on demos "
-                "collected from it (lerobot-pocketdp3-collect)"
-            )
-        if not np.all(np.isfinite(act)):
-            raise ValueError(f"action must be finite, got {act.tolist()}")
-        raw_obs, reward, _, _, mw_info = self._sim.env.step(np.clip(act, -1.0, 1.0))
+        act = self._checked_action(
+            action, hint=f": a policy trained on a dataset whose action dimension is not {ACTION_DIM} cannot act in "
+            "this env; train on demos collected from it (lerobot-pocketdp3-collect)")
+        raw_obs, reward, _, _, mw_info = self._sim.env.step(act)
         self._raw_obs = raw_obs
         self._steps += 1
         success = bool(mw_info.get("success", 0.0))
@@ -351,29 +310,10 @@ class MetaWorldPointCloudEnv(gym.Env):
         info = {"is_success": success, "success_steps": self._success_steps}
         return self._observe(), float(reward), terminated, truncated, info
 
-    def render(self) -> np.ndarray:
-        """The current RGB frame, (H, W, 3) uint8 (rendered on demand when ``use_pixels`` is off)."""
-        if self._last_rgb is not None:
-            return self._last_rgb
-        rgb, _ = self._ensure_sim().render(rgb=True, depth=False)
-        return rgb
-
-    # -- for the scripted expert (demo collection) -------------------------------------------------
-    @property
-    def expert_observation(self) -> np.ndarray:
-        """MetaWorld's own (39,) state vector with the goal, as the scripted experts expect."""
-        if self._raw_obs is None:
-            raise RuntimeError(f"{self.task}: call reset() first")
-        return self._raw_obs
-
+    # -- for the scripted expert (demo collection); `expert_observation` is MetaWorld's (39,) state with the goal --
     def make_expert(self) -> Any:
         """A fresh instance of the task's scripted expert (``metaworld.policies``)."""
         return self._ensure_sim().expert_cls()
-
-    def close(self) -> None:
-        if self._sim is not None:
-            self._sim.close()
-            self._sim = None
 
 
 @dataclass(frozen=True)
