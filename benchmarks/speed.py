@@ -158,21 +158,27 @@ class LatencyRunner:
         sw.lap("total", synchronize=True)
         return sw.stages
 
+    def _cropped(self):
+        """Depth -> the (K, 3) points in the box: the new fused pass, or today's two stages from the frozen module."""
+        if self.fused:
+            return self.pipe.world_points_in_box(self.depth)
+        p = self.pipe
+        return pointcloud_today.crop_to_box(pointcloud_today.depth_to_world_points(self.depth, p.intrinsics, p.pose,
+                                                                                   p.rays), p.box)
+
+    def _sampled(self, cropped):
+        """(K, 3) -> (N, 3) by the new or today's farthest point sampling."""
+        if self.fused:
+            return self.pipe.sample(cropped)
+        p = self.pipe
+        return pointcloud_today.sample_fixed_size(cropped, p.n_points, min_points=p.min_points, box=p.box,
+                                                  h=p.fps_tree_height)
+
     def end_to_end(self) -> dict[str, float]:
         sw = Stopwatch(self.device)
-        if self.fused:
-            cropped = self.pipe.world_points_in_box(self.depth)
-            sw.lap("back-project + crop")
-        else:  # today's two stages, from the frozen module
-            p = self.pipe
-            world = pointcloud_today.depth_to_world_points(self.depth, p.intrinsics, p.pose, p.rays)
-            cropped = pointcloud_today.crop_to_box(world, p.box)
-            sw.lap("back-project + crop")
-        if self.fused:
-            cloud = self.pipe.sample(cropped)
-        else:
-            cloud = pointcloud_today.sample_fixed_size(cropped, self.pipe.n_points, min_points=self.pipe.min_points,
-                                                       box=self.pipe.box, h=self.pipe.fps_tree_height)
+        cropped = self._cropped()
+        sw.lap("back-project + crop")
+        cloud = self._sampled(cropped)
         sw.lap("FPS")
         obs = self.pre({OBS_POINTCLOUD: cloud, OBS_STATE: self.state})
         if not self.via_select:
@@ -196,11 +202,7 @@ class LatencyRunner:
         queued = len(self.policy._queues[ACTION])
         kind = "chunk" if queued == 0 else "history" if queued < self.policy.config.n_obs_steps else "queued"
         sw = Stopwatch(self.device)
-        cloud = self.pipe.sample(self.pipe.world_points_in_box(self.depth)) if self.fused else \
-            pointcloud_today.sample_fixed_size(
-                pointcloud_today.crop_to_box(pointcloud_today.depth_to_world_points(
-                    self.depth, self.pipe.intrinsics, self.pipe.pose, self.pipe.rays), self.pipe.box),
-                self.pipe.n_points, min_points=self.pipe.min_points, box=self.pipe.box, h=self.pipe.fps_tree_height)
+        cloud = self._sampled(self._cropped())
         sw.lap("points")
         obs = self.pre({OBS_POINTCLOUD: cloud, OBS_STATE: self.state})
         sw.lap("normalise", synchronize=True)

@@ -134,6 +134,14 @@ def test_fps_search_height_keeps_the_start_and_the_points(n_points, search_h):
     assert not np.array_equal(farthest_point_sampling(pts, 128, h=search_h)[0], want[0])
 
 
+@pytest.mark.parametrize("field", ["fps_tree_height", "fps_search_height"])
+def test_pipeline_refuses_a_tree_height_below_one(field):
+    intr = CameraIntrinsics.from_fovy(45.0, 8, 8)
+    pose = CameraPose(position=(0, 0, 1), rotation=((1, 0, 0), (0, 1, 0), (0, 0, 1)))
+    with pytest.raises(ValueError, match=rf"{field} must be at least 1, got 0"):
+        PointCloudPipeline(intr, pose, CropBox(low=(0, 0, 0), high=(1, 1, 1)), **{field: 0})
+
+
 def test_fps_search_height_falls_back_when_the_start_moves(monkeypatch):
     """If the search tree did not keep the start at its first place, the plain call's points are returned."""
     import fpsample

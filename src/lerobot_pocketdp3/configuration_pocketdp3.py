@@ -74,7 +74,7 @@ class PocketDP3Config(PreTrainedConfig):
         inference_backend: "eager" (default) runs inference op by op. "compile" runs the observation-to-actions
             path (encoder, condition, DDIM steps) as torch.compile (Inductor, C++ wrapper) programs: in an episode,
             one that encodes an observation as it arrives and one for the chunk step; each is compiled on its first
-            call for each batch shape (20-30 s each on a 2-core CPU; a C++ compiler on a CPU, Triton on a GPU),
+            call for each batch shape (20-23 s for `act` on a 2-core CPU; a C++ compiler on a CPU, Triton on a GPU),
             then faster per call (benchmarks/speed.py, README "Speed"). The same noise gives the same actions to
             float rounding. Can be changed on a trained policy (`--policy.inference_backend=compile`).
         beta_schedule: diffusers beta schedule name.
@@ -96,8 +96,9 @@ class PocketDP3Config(PreTrainedConfig):
         optimizer_weight_decay: AdamW weight decay (1e-8 on Adroit and MetaWorld, 1e-6 on RoboTwin).
         optimizer_fused: Run AdamW as torch's fused kernel (one kernel over all parameters instead of a loop over the
             parameter tensors): the same update to float rounding (tests/test_speed.py), 0.07x the looped step's
-            time on this CPU, about 10% of a training step at batch 64 (benchmarks/speed.py). lerobot-train's stock
-            AdamW gets it through the parameter group that `get_optim_params` returns. False: torch's default.
+            time here (a dev measurement under load), 2-12% of a training step in two benchmarks/speed.py runs.
+            lerobot-train's stock AdamW gets it through the parameter group that `get_optim_params` returns. False:
+            torch's default.
         scheduler_name: diffusers learning-rate schedule name.
         scheduler_warmup_steps: Learning-rate warm-up steps.
         optimizer_grad_clip_norm: Gradient-norm clipping threshold that lerobot-train applies (0 disables it).

@@ -698,9 +698,11 @@ class PocketDP3Policy(PreTrainedPolicy):
         newest, earlier = frames[-1], frames[:-1]
         model = self.inference_model
         self._encode_frames(model, earlier)
-        steps = ddim_steps(self.noise_scheduler, self.config.num_inference_steps)
         if self.config.inference_backend == "compile":
+            # At an episode's first chunk the earlier frames are the newest one repeated: encoded above, and once
+            # more inside the program (one extra point-cloud pass per episode, for one program fewer).
             noise = self._initial_noise(newest.pointcloud, noise, generator)
+            steps = ddim_steps(self.noise_scheduler, self.config.num_inference_steps)
             if earlier:
                 history = torch.cat([f.feature for f in earlier], dim=-1)  # (B, (T-1) * D)
                 actions, newest.feature = self._run_compiled(model, "act_with_history", history, newest.pointcloud,

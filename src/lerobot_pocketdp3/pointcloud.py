@@ -378,6 +378,10 @@ class PointCloudPipeline:
             raise ValueError(f"n_points must be positive, got {self.n_points}")
         if self.min_points < 1:
             raise ValueError(f"min_points must be at least 1, got {self.min_points}")
+        for name in ("fps_tree_height", "fps_search_height"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be at least 1, got {value}")
 
     @cached_property
     def rays(self) -> FloatArray:
