@@ -46,8 +46,12 @@ def base_parser(description: str) -> argparse.ArgumentParser:
     parser.add_argument("--quick", action="store_true", help="few calls, for a smoke test (numbers are noisy)")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (set explicitly)")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="folder for the markdown and JSON results")
-    parser.add_argument("--tag", default="", help="suffix of the result file names (default: the device; a speed "
-                        "benchmark's names also carry the CPU class, e.g. cpu-avx2 or cpu-amx-bf16, before the tag)")
+    parser.add_argument(
+        "--tag",
+        default="",
+        help="suffix of the result file names (default: the device; a speed "
+        "benchmark's names also carry the CPU class, e.g. cpu-avx2 or cpu-amx-bf16, before the tag)",
+    )
     return parser
 
 
@@ -61,8 +65,14 @@ def setup(args: argparse.Namespace) -> torch.device:
 
 def _git_commit() -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
-                             capture_output=True, text=True, timeout=5, check=True)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        )
         return out.stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
@@ -106,9 +116,13 @@ def machine_markdown(info: dict[str, Any]) -> str:
     if "cpu_capability" in info:
         native = "native bf16" if info["cpu_native_bf16"] else "no native bf16"
         cpu += f", torch CPU capability {info['cpu_capability']}, {native}"
-    parts = [cpu + ")", f"torch {info['torch']}",
-             f"{info['torch_threads']} torch threads", f"lerobot {info['lerobot']}",
-             f"device {info['device']}"]
+    parts = [
+        cpu + ")",
+        f"torch {info['torch']}",
+        f"{info['torch_threads']} torch threads",
+        f"lerobot {info['lerobot']}",
+        f"device {info['device']}",
+    ]
     if "gpu" in info:
         parts.append(f"GPU {info['gpu']}")
     if "load_avg_1min_at_start" in info:
@@ -214,8 +228,15 @@ def default_tag(device: str) -> str:
     return f"cpu-{cpu_class()}" if str(device) == "cpu" else str(device)
 
 
-def write_results(args: argparse.Namespace, name: str, title: str, body_md: str, data: dict[str, Any],
-                  machine: dict[str, Any], per_cpu_class: bool = False) -> tuple[Path, Path]:
+def write_results(
+    args: argparse.Namespace,
+    name: str,
+    title: str,
+    body_md: str,
+    data: dict[str, Any],
+    machine: dict[str, Any],
+    per_cpu_class: bool = False,
+) -> tuple[Path, Path]:
     """Writes `<out>/<name>_<tag>.md` and `.json`; prints the markdown. Returns both paths.
 
     `per_cpu_class` (speed benchmarks): the names start with the device and the CPU class, e.g.
@@ -227,13 +248,18 @@ def write_results(args: argparse.Namespace, name: str, title: str, body_md: str,
         tag = args.tag or args.device
     args.out.mkdir(parents=True, exist_ok=True)
     md_path, json_path = args.out / f"{name}_{tag}.md", args.out / f"{name}_{tag}.json"
+
     def value(v):
         return " ".join(str(x) for x in v) if isinstance(v, list | tuple) else str(v)
 
-    cmd = "python -m benchmarks." + name + "".join(
-        f" --{k.replace('_', '-')}" + ("" if v is True else f" {value(v)}")
-        for k, v in sorted(vars(args).items())
-        if k not in ("out",) and v not in (False, None, "")
+    cmd = (
+        "python -m benchmarks."
+        + name
+        + "".join(
+            f" --{k.replace('_', '-')}" + ("" if v is True else f" {value(v)}")
+            for k, v in sorted(vars(args).items())
+            if k not in ("out",) and v not in (False, None, "")
+        )
     )
     try:
         machine = {**machine, "load_avg_1min_at_end": round(os.getloadavg()[0], 2)}
@@ -241,8 +267,9 @@ def write_results(args: argparse.Namespace, name: str, title: str, body_md: str,
         pass
     text = f"## {title}\n\n{machine_markdown(machine)}\n\nCommand: `{cmd}`\n\n{body_md}\n"
     md_path.write_text(text)
-    json_path.write_text(json.dumps({"benchmark": name, "command": cmd, "machine": machine, **data},
-                                    indent=2, default=str) + "\n")
+    json_path.write_text(
+        json.dumps({"benchmark": name, "command": cmd, "machine": machine, **data}, indent=2, default=str) + "\n"
+    )
     print(text)
     print(f"wrote {md_path} and {json_path}")
     return md_path, json_path
@@ -260,15 +287,19 @@ def pocketdp3_config(variant: str = "tiny", num_inference_steps: int = 2, device
     from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
 
     return PocketDP3Config(
-        input_features={OBS_POINTCLOUD: PolicyFeature(FeatureType.STATE, (N_POINTS, 3)),
-                        OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,))},
+        input_features={
+            OBS_POINTCLOUD: PolicyFeature(FeatureType.STATE, (N_POINTS, 3)),
+            OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+        },
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
-        variant=variant, num_inference_steps=num_inference_steps, device=device, **kwargs,
+        variant=variant,
+        num_inference_steps=num_inference_steps,
+        device=device,
+        **kwargs,
     )
 
 
-def diffusion_config(scheduler: str = "DDPM", num_inference_steps: int | None = None, device: str = "cpu",
-                     **kwargs):
+def diffusion_config(scheduler: str = "DDPM", num_inference_steps: int | None = None, device: str = "cpu", **kwargs):
     """LeRobot DiffusionConfig for image (3, 128, 128) + state (9,) -> action (4,), its defaults otherwise
     (`kwargs` override fields, e.g. MetaWorld's horizon 16).
 
@@ -278,16 +309,22 @@ def diffusion_config(scheduler: str = "DDPM", num_inference_steps: int | None = 
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
     return DiffusionConfig(
-        input_features={OBS_IMAGE: PolicyFeature(FeatureType.VISUAL, IMAGE_SHAPE),
-                        OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,))},
+        input_features={
+            OBS_IMAGE: PolicyFeature(FeatureType.VISUAL, IMAGE_SHAPE),
+            OBS_STATE: PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+        },
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
-        pretrained_backbone_weights=None, noise_scheduler_type=scheduler,
-        num_inference_steps=num_inference_steps, device=device, **kwargs,
+        pretrained_backbone_weights=None,
+        noise_scheduler_type=scheduler,
+        num_inference_steps=num_inference_steps,
+        device=device,
+        **kwargs,
     )
 
 
 def metaworld_like_stats() -> dict[str, dict[str, torch.Tensor]]:
     """Dataset stats of MetaWorld-like ranges (workspace box, end-effector positions, actions in [-1, 1])."""
+
     def mm(lo, hi):
         lo_t, hi_t = torch.tensor(lo, dtype=torch.float32), torch.tensor(hi, dtype=torch.float32)
         return {"min": lo_t, "max": hi_t, "mean": (lo_t + hi_t) / 2, "std": (hi_t - lo_t) / 4}
@@ -299,8 +336,12 @@ def metaworld_like_stats() -> dict[str, dict[str, torch.Tensor]]:
         OBS_STATE: mm(state_lo, state_hi),
         ACTION: mm([-1.0] * ACTION_DIM, [1.0] * ACTION_DIM),
     }
-    img = {"min": torch.zeros(3, 1, 1), "max": torch.ones(3, 1, 1),
-           "mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}
+    img = {
+        "min": torch.zeros(3, 1, 1),
+        "max": torch.ones(3, 1, 1),
+        "mean": torch.full((3, 1, 1), 0.5),
+        "std": torch.full((3, 1, 1), 0.25),
+    }
     stats[OBS_IMAGE] = img
     return stats
 

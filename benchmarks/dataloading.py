@@ -65,17 +65,19 @@ def write_dataset(root: Path, n_episodes: int, episode_len: int, with_image: boo
     if with_image:
         features[OBS_IMAGE] = {"dtype": "image", "shape": (128, 128, 3), "names": ["height", "width", "channels"]}
     rng = np.random.default_rng(seed)
-    ds = LeRobotDataset.create(repo_id="local/pocketdp3_bench", fps=FPS, features=features, root=root,
-                               use_videos=False)
+    ds = LeRobotDataset.create(repo_id="local/pocketdp3_bench", fps=FPS, features=features, root=root, use_videos=False)
     base_cloud = rng.uniform([-0.5, 0.3, 0.0], [0.5, 0.9, 0.5], (N_POINTS, 3)).astype(np.float32)
     for _ in range(n_episodes):
         ee = rng.uniform([-0.2, 0.5, 0.1], [0.2, 0.7, 0.3]).astype(np.float32)
         for _ in range(episode_len):
             act = rng.uniform(-1, 1, ACTION_DIM).astype(np.float32)
             ee = (ee + 0.01 * act[:3]).astype(np.float32)
-            frame = {OBS_POINTCLOUD: base_cloud + 0.005 * rng.standard_normal((N_POINTS, 3)).astype(np.float32),
-                     OBS_STATE: np.concatenate([ee, ee + 0.01, ee - 0.01]).astype(np.float32),
-                     ACTION: act, "task": "benchmark"}
+            frame = {
+                OBS_POINTCLOUD: base_cloud + 0.005 * rng.standard_normal((N_POINTS, 3)).astype(np.float32),
+                OBS_STATE: np.concatenate([ee, ee + 0.01, ee - 0.01]).astype(np.float32),
+                ACTION: act,
+                "task": "benchmark",
+            }
             if with_image:
                 frame[OBS_IMAGE] = rng.integers(0, 256, (128, 128, 3), dtype=np.uint8)
             ds.add_frame(frame)
@@ -98,12 +100,23 @@ def open_dataset(root: Path, repo_id: str, config):
 def make_loader(ds, config, batch_size: int, num_workers: int, device):
     from lerobot.datasets import EpisodeAwareSampler
 
-    sampler = EpisodeAwareSampler(ds.meta.episodes["dataset_from_index"], ds.meta.episodes["dataset_to_index"],
-                                  episode_indices_to_use=ds.episodes, drop_n_last_frames=config.drop_n_last_frames,
-                                  shuffle=True, seed=0)
-    return torch.utils.data.DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
-                                       pin_memory=device.type == "cuda", drop_last=True,
-                                       persistent_workers=num_workers > 0)
+    sampler = EpisodeAwareSampler(
+        ds.meta.episodes["dataset_from_index"],
+        ds.meta.episodes["dataset_to_index"],
+        episode_indices_to_use=ds.episodes,
+        drop_n_last_frames=config.drop_n_last_frames,
+        shuffle=True,
+        seed=0,
+    )
+    return torch.utils.data.DataLoader(
+        ds,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=num_workers,
+        pin_memory=device.type == "cuda",
+        drop_last=True,
+        persistent_workers=num_workers > 0,
+    )
 
 
 def use_reader(kind: str) -> None:
@@ -152,8 +165,9 @@ def main() -> None:
     parser.add_argument("--repo-id", default="local/pocketdp3_bench")
     parser.add_argument("--with-image", action="store_true", help="add a 128x128 image feature to the dataset")
     parser.add_argument("--batch-size", type=int, default=128)
-    parser.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
-                        help="precision of the training step compared against")
+    parser.add_argument(
+        "--precision", choices=["fp32", "bf16"], default="bf16", help="precision of the training step compared against"
+    )
     args = parser.parse_args()
     device = setup(args)
     machine = machine_info(device)
@@ -194,13 +208,27 @@ def main() -> None:
             policy.update()
 
         keep = (OBS_POINTCLOUD, OBS_STATE, ACTION, "action_is_pad")
-        rows, data = [], {"dataset": {"root": str(root), "frames": ds.num_frames, "episodes": ds.num_episodes,
-                                      "features": features, "fps": ds.meta.fps, "write_s": write_s},
-                          "delta_timestamps": dt, "batch_size": args.batch_size, "results": {}}
+        rows, data = (
+            [],
+            {
+                "dataset": {
+                    "root": str(root),
+                    "frames": ds.num_frames,
+                    "episodes": ds.num_episodes,
+                    "features": features,
+                    "fps": ds.meta.fps,
+                    "write_s": write_s,
+                },
+                "delta_timestamps": dt,
+                "batch_size": args.batch_size,
+                "results": {},
+            },
+        )
 
         # The training step alone, on a batch that is already loaded and normalised.
-        ready = pre({k: v for k, v in next(iter(make_loader(ds, cfg, args.batch_size, 0, device))).items()
-                     if k in keep})
+        ready = pre(
+            {k: v for k, v in next(iter(make_loader(ds, cfg, args.batch_size, 0, device))).items() if k in keep}
+        )
         train_step(ready)
         train_step(ready)
         step_times = []
@@ -211,8 +239,15 @@ def main() -> None:
             step_times.append(time.perf_counter() - t0)
         step_rate = args.batch_size / statistics.median(step_times)
         data["results"]["train_step_only"] = {"samples_per_s": step_rate, "n": n_steps}
-        rows.append([f"training step only (tiny, {args.precision}, EMA update included)", "-",
-                     fmt(step_rate, 1), "1.00x", n_steps])
+        rows.append(
+            [
+                f"training step only (tiny, {args.precision}, EMA update included)",
+                "-",
+                fmt(step_rate, 1),
+                "1.00x",
+                n_steps,
+            ]
+        )
 
         for reader in ("lerobot", "fast"):
             use_reader(reader)
@@ -238,19 +273,29 @@ def main() -> None:
                     times.append(time.perf_counter() - t0)
                 loop_rate = args.batch_size / statistics.median(times)
                 data["results"][f"{reader}_load_preprocess_train_nw{nw}"] = {"samples_per_s": loop_rate, "n": ns}
-                rows.append([f"{label}: load + preprocess + training step", nw, fmt(loop_rate, 1),
-                             f"{loop_rate / step_rate:.2f}x", ns])
+                rows.append(
+                    [
+                        f"{label}: load + preprocess + training step",
+                        nw,
+                        fmt(loop_rate, 1),
+                        f"{loop_rate / step_rate:.2f}x",
+                        ns,
+                    ]
+                )
                 del it, loader
         use_reader("fast")
         table = md_table(["What", "Workers", "Samples/s", "vs training step alone", "Batches timed"], rows)
         shape = ", ".join(f"{k} {tuple(v.shape)}" for k, v in ready.items() if k in keep)
-        body = (f"Dataset {source}: {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.meta.fps} fps, "
-                f"features {features}" + (f" (written in {write_s:.0f} s)" if write_s else "") + ". "
-                f"Batch {args.batch_size}: {shape}. Medians over the batches timed after warm-up "
-                "(worker start-up excluded). On a CPU the loader workers share the cores with the training "
-                "step.\n\n" + table)
-        write_results(args, "dataloading", "Data loading against the training step", body, data, machine,
-            per_cpu_class=True)
+        body = (
+            f"Dataset {source}: {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.meta.fps} fps, "
+            f"features {features}" + (f" (written in {write_s:.0f} s)" if write_s else "") + ". "
+            f"Batch {args.batch_size}: {shape}. Medians over the batches timed after warm-up "
+            "(worker start-up excluded). On a CPU the loader workers share the cores with the training "
+            "step.\n\n" + table
+        )
+        write_results(
+            args, "dataloading", "Data loading against the training step", body, data, machine, per_cpu_class=True
+        )
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)

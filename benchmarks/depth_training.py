@@ -29,12 +29,24 @@ LOG_RE = re.compile(r"step:(\S+) .*updt_s:([0-9.]+) data_s:([0-9.]+)")
 
 def train_step_seconds(args, root: Path, repo_id: str, extra: list[str], out: Path) -> dict:
     bin_dir = Path(sys.executable).parent
-    cmd = [str(bin_dir / "lerobot-train"), "--policy.type=pocketdp3", "--policy.device=" + args.device,
-           "--policy.push_to_hub=false", *precision_flags(bf16_is_native(args.device), args.device),
-           f"--dataset.repo_id={repo_id}",
-           f"--dataset.root={root}", f"--policy.depth_key={KEY}", f"--steps={args.steps}",
-           f"--batch_size={args.batch_size}", f"--log_freq={args.log_freq}", f"--save_freq={10 * args.steps}",
-           f"--num_workers={args.workers}", *tracker_flags(), f"--output_dir={out}", *extra]
+    cmd = [
+        str(bin_dir / "lerobot-train"),
+        "--policy.type=pocketdp3",
+        "--policy.device=" + args.device,
+        "--policy.push_to_hub=false",
+        *precision_flags(bf16_is_native(args.device), args.device),
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        f"--policy.depth_key={KEY}",
+        f"--steps={args.steps}",
+        f"--batch_size={args.batch_size}",
+        f"--log_freq={args.log_freq}",
+        f"--save_freq={10 * args.steps}",
+        f"--num_workers={args.workers}",
+        *tracker_flags(),
+        f"--output_dir={out}",
+        *extra,
+    ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=3600)
     if res.returncode != 0:
@@ -64,21 +76,43 @@ def main() -> None:
     machine = machine_info(device)
     box = "[" + ",".join(str(v) for v in args.box) + "]"
     with tempfile.TemporaryDirectory() as tmp:
-        fly = train_step_seconds(args, args.depth_root, args.depth_repo_id, [f"--policy.depth_box={box}"],
-                                 Path(tmp) / "fly")
+        fly = train_step_seconds(
+            args, args.depth_root, args.depth_repo_id, [f"--policy.depth_box={box}"], Path(tmp) / "fly"
+        )
         baked = train_step_seconds(args, args.points_root, args.points_repo_id, [], Path(tmp) / "baked")
-    rows = [["on the fly (depth video decoded, step in the preprocessor)", fmt(fly["data_s"], 3),
-             fmt(fly["updt_s"], 3), f"**{fmt(fly['step_s'], 3)}**", fmt(args.batch_size / fly["step_s"], 1)],
-            ["converted once (points in the dataset)", fmt(baked["data_s"], 3), fmt(baked["updt_s"], 3),
-             f"**{fmt(baked['step_s'], 3)}**", fmt(args.batch_size / baked["step_s"], 1)]]
+    rows = [
+        [
+            "on the fly (depth video decoded, step in the preprocessor)",
+            fmt(fly["data_s"], 3),
+            fmt(fly["updt_s"], 3),
+            f"**{fmt(fly['step_s'], 3)}**",
+            fmt(args.batch_size / fly["step_s"], 1),
+        ],
+        [
+            "converted once (points in the dataset)",
+            fmt(baked["data_s"], 3),
+            fmt(baked["updt_s"], 3),
+            f"**{fmt(baked['step_s'], 3)}**",
+            fmt(args.batch_size / baked["step_s"], 1),
+        ],
+    ]
     ratio = fly["step_s"] / baked["step_s"]
     precision = precision_name(bf16_is_native("cpu"))  # lerobot-train's automatic choice for PocketDP3
-    body = (f"lerobot-train, PocketDP3-tiny, batch {args.batch_size}, {args.workers} worker(s), {precision}, "
-            f"{args.steps} steps logged every {args.log_freq} (first interval dropped); depth 480 x 640.\n\n"
-            + md_table(["training from", "data_s", "updt_s", "s per step", "samples/s"], rows)
-            + f"\n\nConverted / on the fly: **{ratio:.1f}x** faster per optimizer step.")
-    write_results(args, "depth_training", "Training from depth: on the fly vs converted", body,
-                  {"on_the_fly": fly, "converted": baked, "speedup": ratio}, machine, per_cpu_class=True)
+    body = (
+        f"lerobot-train, PocketDP3-tiny, batch {args.batch_size}, {args.workers} worker(s), {precision}, "
+        f"{args.steps} steps logged every {args.log_freq} (first interval dropped); depth 480 x 640.\n\n"
+        + md_table(["training from", "data_s", "updt_s", "s per step", "samples/s"], rows)
+        + f"\n\nConverted / on the fly: **{ratio:.1f}x** faster per optimizer step."
+    )
+    write_results(
+        args,
+        "depth_training",
+        "Training from depth: on the fly vs converted",
+        body,
+        {"on_the_fly": fly, "converted": baked, "speedup": ratio},
+        machine,
+        per_cpu_class=True,
+    )
 
 
 if __name__ == "__main__":

@@ -112,9 +112,12 @@ def main() -> None:
             loss, grads = loss_and_grads(pol, batch, dtype, device)
             tol = {"atol": 1e-6, "rtol": 1e-5} if dtype is None else {"atol": 1e-3, "rtol": 1e-2}
             same[name] = bool(torch.equal(loss, ref_loss) or torch.allclose(loss, ref_loss, **tol)) and all(
-                torch.allclose(a, b, **tol) for a, b in zip(grads, ref_grads, strict=True))
-        opts = {n: torch.optim.AdamW(p.model.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-8)
-                for n, p in variants.items()}
+                torch.allclose(a, b, **tol) for a, b in zip(grads, ref_grads, strict=True)
+            )
+        opts = {
+            n: torch.optim.AdamW(p.model.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-8)
+            for n, p in variants.items()
+        }
 
         def step(name, variants=variants, opts=opts, dtype=dtype):
             train_step(variants[name], opts[name], batch, dtype, device)
@@ -133,19 +136,44 @@ def main() -> None:
         base_med = statistics.median(times["baseline"])
         for name in variants:
             med = statistics.median(times[name])
-            data["results"][f"{precision}_{name}"] = {"median_step_ms": 1000 * med, "n": len(times[name]),
-                                                      "same_function": same[name],
-                                                      "samples_per_s": args.batch_size / med}
-            rows.append([name, precision, fmt(1000 * med), fmt(args.batch_size / med, 1),
-                         f"{base_med / med:.2f}x", "yes" if same[name] else "NO", len(times[name])])
-    table = md_table(["Candidate", "Precision", "Step median (ms)", "Samples/s", "Speedup vs baseline",
-                      "Same loss and gradients", "Steps timed"], rows)
-    body = (f"PocketDP3-tiny, batch {args.batch_size}, synthetic normalised MetaWorld-shaped batch; steps of "
-            f"all candidates interleaved over {rounds} rounds in one process. 'Same' = loss and every gradient "
-            "allclose to the baseline's for the same batch and noise (fp32: atol 1e-6, rtol 1e-5; bf16: atol "
-            "1e-3, rtol 1e-2).\n\n" + table)
-    write_results(args, "encoder_speedups", "Candidate speedups of the training step", body, data, machine,
-        per_cpu_class=True)
+            data["results"][f"{precision}_{name}"] = {
+                "median_step_ms": 1000 * med,
+                "n": len(times[name]),
+                "same_function": same[name],
+                "samples_per_s": args.batch_size / med,
+            }
+            rows.append(
+                [
+                    name,
+                    precision,
+                    fmt(1000 * med),
+                    fmt(args.batch_size / med, 1),
+                    f"{base_med / med:.2f}x",
+                    "yes" if same[name] else "NO",
+                    len(times[name]),
+                ]
+            )
+    table = md_table(
+        [
+            "Candidate",
+            "Precision",
+            "Step median (ms)",
+            "Samples/s",
+            "Speedup vs baseline",
+            "Same loss and gradients",
+            "Steps timed",
+        ],
+        rows,
+    )
+    body = (
+        f"PocketDP3-tiny, batch {args.batch_size}, synthetic normalised MetaWorld-shaped batch; steps of "
+        f"all candidates interleaved over {rounds} rounds in one process. 'Same' = loss and every gradient "
+        "allclose to the baseline's for the same batch and noise (fp32: atol 1e-6, rtol 1e-5; bf16: atol "
+        "1e-3, rtol 1e-2).\n\n" + table
+    )
+    write_results(
+        args, "encoder_speedups", "Candidate speedups of the training step", body, data, machine, per_cpu_class=True
+    )
 
 
 if __name__ == "__main__":

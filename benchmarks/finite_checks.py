@@ -54,8 +54,7 @@ def main() -> None:
         torch.manual_seed(0)
         policy = PocketDP3Policy(pocketdp3_config(device=str(device), check_finite_every_step=every)).to(device)
         policies[every] = policy.train()
-        optims[every] = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4, betas=(0.95, 0.999),
-                                          weight_decay=1e-8)
+        optims[every] = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-8)
     batch = synthetic_batch(args.batch_size, device)
 
     def step(every: bool) -> None:
@@ -81,16 +80,29 @@ def main() -> None:
                 sync(device)
                 times[every].append(time.perf_counter() - t)
     med = {k: 1000 * statistics.median(v) for k, v in times.items()}
-    rows = [["first 2 batches (default)", fmt(med[False]), "1.00"],
-            ["every step (`check_finite_every_step=true`)", fmt(med[True]), fmt(med[True] / med[False], 3)]]
+    rows = [
+        ["first 2 batches (default)", fmt(med[False]), "1.00"],
+        ["every step (`check_finite_every_step=true`)", fmt(med[True]), fmt(med[True] / med[False], 3)],
+    ]
     body = md_table(["NaN/inf checks", "ms per training step (median)", "ratio"], rows)
-    body += (f"\n\nBatch {args.batch_size}, {precision_name(amp)}, {args.blocks} x {args.steps} steps per setting, "
-             "alternating blocks.")
-    write_results(args, "finite_checks", "Cost of the NaN/inf input checks in a training step", body,
-                  {"median_ms": {"default": med[False], "every_step": med[True]},
-                   "ratio": med[True] / med[False], "batch_size": args.batch_size,
-                   "steps": {k: len(v) for k, v in times.items()}},
-                  machine_info(device), per_cpu_class=True)
+    body += (
+        f"\n\nBatch {args.batch_size}, {precision_name(amp)}, {args.blocks} x {args.steps} steps per setting, "
+        "alternating blocks."
+    )
+    write_results(
+        args,
+        "finite_checks",
+        "Cost of the NaN/inf input checks in a training step",
+        body,
+        {
+            "median_ms": {"default": med[False], "every_step": med[True]},
+            "ratio": med[True] / med[False],
+            "batch_size": args.batch_size,
+            "steps": {k: len(v) for k, v in times.items()},
+        },
+        machine_info(device),
+        per_cpu_class=True,
+    )
 
 
 if __name__ == "__main__":

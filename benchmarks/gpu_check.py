@@ -85,9 +85,14 @@ def check_winners_backward(device, batch_size: int) -> list[dict]:
         worst = max(((grads_w[n] - g).norm() / g.norm().clamp_min(1e-12)).item() for n, g in grads_d.items())
         loss_gap = abs(loss_w - loss_d) / max(abs(loss_d), 1e-12)
         ok = worst <= GRAD_TOLERANCE[precision] and loss_gap <= 1e-5
-        rows.append({"check": f"winners-only backward vs dense, {precision}", "value": worst,
-                     "detail": f"worst tensor {worst:.2e} (tolerance {GRAD_TOLERANCE[precision]:.0e}), loss "
-                               f"{loss_gap:.1e}", "ok": ok})
+        rows.append(
+            {
+                "check": f"winners-only backward vs dense, {precision}",
+                "value": worst,
+                "detail": f"worst tensor {worst:.2e} (tolerance {GRAD_TOLERANCE[precision]:.0e}), loss {loss_gap:.1e}",
+                "ok": ok,
+            }
+        )
     return rows
 
 
@@ -104,16 +109,23 @@ def check_compiled_backend(device) -> dict:
     compile_s = time.perf_counter() - t0
     want = eager.predict_action_chunk(obs, noise=noise)
     gap = (got - want).abs().max().item()
-    return {"check": "compiled backend vs eager, fp32", "value": gap,
-            "detail": f"max |difference| {gap:.1e} (tolerance {COMPILE_TOLERANCE:.0e}); first call {compile_s:.1f} s",
-            "ok": gap <= COMPILE_TOLERANCE}
+    return {
+        "check": "compiled backend vs eager, fp32",
+        "value": gap,
+        "detail": f"max |difference| {gap:.1e} (tolerance {COMPILE_TOLERANCE:.0e}); first call {compile_s:.1f} s",
+        "ok": gap <= COMPILE_TOLERANCE,
+    }
 
 
 def check_sync_free_training(device, batch_size: int, steps: int, amp: bool) -> dict:
     """Device-to-host syncs in training steps after the first two batches (whose NaN checks read back a value)."""
     if device.type != "cuda":
-        return {"check": "training steps without a device-to-host sync", "value": None,
-                "detail": "not applicable: CUDA only (set_sync_debug_mode)", "ok": True}
+        return {
+            "check": "training steps without a device-to-host sync",
+            "value": None,
+            "detail": "not applicable: CUDA only (set_sync_debug_mode)",
+            "ok": True,
+        }
     policy = _policy("tiny", device).train()
     opt = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     batch = synthetic_batch(batch_size, device)
@@ -140,9 +152,12 @@ def check_sync_free_training(device, batch_size: int, steps: int, amp: bool) -> 
             torch.cuda.set_sync_debug_mode("default")
     syncs = [w for w in caught if "synchroniz" in str(w.message).lower()]
     where = str(syncs[0].message).splitlines()[0] if syncs else ""
-    return {"check": "training steps without a device-to-host sync", "value": len(syncs),
-            "detail": f"{len(syncs)} sync(s) in {steps} steps after the first two" + (f" ({where})" if where else ""),
-            "ok": not syncs}
+    return {
+        "check": "training steps without a device-to-host sync",
+        "value": len(syncs),
+        "detail": f"{len(syncs)} sync(s) in {steps} steps after the first two" + (f" ({where})" if where else ""),
+        "ok": not syncs,
+    }
 
 
 def _median_s(fn, warmup: int, calls: int, device) -> float:
@@ -165,8 +180,11 @@ def training_throughput(device, batch_sizes, warmup: int, steps: int, amp: bool)
                 policy = policy.to(device).train()
                 params = policy.parameters()
                 batch = synthetic_batch(bs, device, image=True)
-            opt = torch.optim.AdamW(params, lr=1e-4) if not name.startswith("PocketDP3") else \
-                policy.config.get_optimizer_preset().build(params)
+            opt = (
+                torch.optim.AdamW(params, lr=1e-4)
+                if not name.startswith("PocketDP3")
+                else policy.config.get_optimizer_preset().build(params)
+            )
 
             def step(policy=policy, opt=opt, batch=batch):
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
@@ -191,16 +209,20 @@ def batch1_latency(device, calls: int, warmup: int, backends=("eager", "compile"
         for backend in backends:
             policy = _policy(variant, device, inference_backend=backend).eval()
             med = _median_s(lambda policy=policy: policy.predict_action_chunk(obs), warmup, calls, device)
-            rows.append({"variant": variant, "backend": backend, "ms": 1000 * med,
-                         "paper_ms": PAPER_LATENCY_MS[variant]})
+            rows.append(
+                {"variant": variant, "backend": backend, "ms": 1000 * med, "paper_ms": PAPER_LATENCY_MS[variant]}
+            )
     return rows
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = base_parser(__doc__.splitlines()[0])
     parser.set_defaults(device="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--dry-run", action="store_true",
-                        help="a handful of steps at small batches: checks that every path runs, numbers meaningless")
+    parser.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="a handful of steps at small batches: checks that every path runs, numbers meaningless",
+    )
     args = parser.parse_args(argv)
     device = setup(args)
     machine = machine_info(device)
@@ -217,21 +239,47 @@ def main(argv: list[str] | None = None) -> int:
     latency = batch1_latency(device, 3 if dry else 200, 1 if dry else 30, ("eager",) if dry else ("eager", "compile"))
     elapsed = time.perf_counter() - t_start
 
-    body = f"Hardware: {describe_device(device)}; training in {precision_name(amp)}" + (
-        "; **dry run** (a handful of steps at tiny batches: the numbers only show that every path runs)" if dry else ""
-    ) + f"; {elapsed:.0f} s in all.\n\n### Exactness on {device.type}\n\n"
-    body += md_table(["check", "result", "passed"],
-                     [[c["check"], c["detail"], "yes" if c["ok"] else "**no**"] for c in checks])
+    body = (
+        f"Hardware: {describe_device(device)}; training in {precision_name(amp)}"
+        + (
+            "; **dry run** (a handful of steps at tiny batches: the numbers only show that every path runs)"
+            if dry
+            else ""
+        )
+        + f"; {elapsed:.0f} s in all.\n\n### Exactness on {device.type}\n\n"
+    )
+    body += md_table(
+        ["check", "result", "passed"], [[c["check"], c["detail"], "yes" if c["ok"] else "**no**"] for c in checks]
+    )
     body += f"\n\n### Training throughput ({precision_name(amp)}, synthetic MetaWorld-shaped batches)\n\n"
-    body += md_table(["policy", "batch", "ms per step", "samples/s", "vs DiffusionPolicy"],
-                     [[r["policy"], r["batch_size"], fmt(r["step_ms"]), fmt(r["samples_per_s"], 1),
-                       f"{r['vs_diffusion']:.1f}x"] for r in training])
+    body += md_table(
+        ["policy", "batch", "ms per step", "samples/s", "vs DiffusionPolicy"],
+        [
+            [r["policy"], r["batch_size"], fmt(r["step_ms"]), fmt(r["samples_per_s"], 1), f"{r['vs_diffusion']:.1f}x"]
+            for r in training
+        ],
+    )
     body += "\n\n### Batch-1 latency, 2 DDIM steps (normalised observation -> action chunk)\n\n"
-    body += md_table(["variant", "backend", "ms (median)", "paper (RTX 5880 Ada, ms)"],
-                     [[r["variant"], r["backend"], fmt(r["ms"]), fmt(r["paper_ms"])] for r in latency])
-    write_results(args, "gpu_check", "GPU check: exactness, training throughput, latency", body,
-                  {"dry_run": dry, "precision": precision_name(amp), "checks": checks, "training": training,
-                   "latency": latency, "seconds": elapsed}, machine, per_cpu_class=True)
+    body += md_table(
+        ["variant", "backend", "ms (median)", "paper (RTX 5880 Ada, ms)"],
+        [[r["variant"], r["backend"], fmt(r["ms"]), fmt(r["paper_ms"])] for r in latency],
+    )
+    write_results(
+        args,
+        "gpu_check",
+        "GPU check: exactness, training throughput, latency",
+        body,
+        {
+            "dry_run": dry,
+            "precision": precision_name(amp),
+            "checks": checks,
+            "training": training,
+            "latency": latency,
+            "seconds": elapsed,
+        },
+        machine,
+        per_cpu_class=True,
+    )
     failed = [c["check"] for c in checks if not c["ok"]]
     if failed:
         print(f"FAILED: {failed}", file=sys.stderr)

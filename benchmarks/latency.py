@@ -68,10 +68,12 @@ def synthetic_scene():
     x = (u - intr.cx) / intr.fx * cam_z
     y = 0.6 - (v - intr.cy) / intr.fy * cam_z
     top = np.zeros((h, w))
-    for (x0, x1, y0, y1, z) in [(-0.16, 0.06, 0.50, 0.80, 0.30),   # gripper
-                                (-0.05, 0.03, 0.80, 0.95, 0.50),   # forearm
-                                (0.10, 0.22, 0.40, 0.52, 0.08),    # an object
-                                (-0.30, -0.18, 0.80, 0.90, 0.05)]:  # another one
+    for x0, x1, y0, y1, z in [
+        (-0.16, 0.06, 0.50, 0.80, 0.30),  # gripper
+        (-0.05, 0.03, 0.80, 0.95, 0.50),  # forearm
+        (0.10, 0.22, 0.40, 0.52, 0.08),  # an object
+        (-0.30, -0.18, 0.80, 0.90, 0.05),
+    ]:  # another one
         top = np.where((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1), np.maximum(top, z), top)
     rng = np.random.default_rng(0)
     depth = (cam_z - top + 0.001 * rng.standard_normal((h, w))).astype(np.float32)
@@ -200,8 +202,10 @@ class ReferenceRunner:
     def end_to_end(self) -> dict[str, float]:
         sw = Stopwatch(self.device)
         cloud = pointcloud_stages(sw, self.pipe, self.depth)
-        obs = {"point_cloud": torch.from_numpy(cloud)[None].to(self.device),
-               "agent_pos": self.state[None].to(self.device)}
+        obs = {
+            "point_cloud": torch.from_numpy(cloud)[None].to(self.device),
+            "agent_pos": self.state[None].to(self.device),
+        }
         raw = {k: torch.stack([self.prev[k], obs[k]], dim=1) for k in obs}
         self.prev = obs
         sw.lap("normalise", synchronize=True)  # only batching here: its normaliser runs inside predict_action
@@ -279,9 +283,13 @@ def measure(runners, methods, n_calls: int, n_warmup: int, rounds: int) -> list[
 def main() -> None:
     parser = base_parser(__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=None, help="timed calls per fast model (default 200, quick 20)")
-    parser.add_argument("--dp-calls", type=int, default=None,
-                        help="rounds of DiffusionPolicy calls, each 1 call at 100 DDPM steps and 2 at 10 DDIM steps "
-                             "(default 3; quick 1, with 1 call each)")
+    parser.add_argument(
+        "--dp-calls",
+        type=int,
+        default=None,
+        help="rounds of DiffusionPolicy calls, each 1 call at 100 DDPM steps and 2 at 10 DDIM steps "
+        "(default 3; quick 1, with 1 call each)",
+    )
     parser.add_argument("--skip-dp", action="store_true", help="leave LeRobot's DiffusionPolicy out")
     args = parser.parse_args()
     device = setup(args)
@@ -295,8 +303,10 @@ def main() -> None:
     n_in_crop = len(pipe.crop(pipe.world_points(depth)))
 
     fast = [PocketRunner(v, s, device, pipe, depth, stats) for v in ("tiny", "base") for s in (1, 2, 10)]
-    fast += [ReferenceRunner("tiny", 2, device, pipe, depth, stats),
-             ReferenceRunner("base", 2, device, pipe, depth, stats)]
+    fast += [
+        ReferenceRunner("tiny", 2, device, pipe, depth, stats),
+        ReferenceRunner("base", 2, device, pipe, depth, stats),
+    ]
     names = {r.key: r.name for r in fast}
 
     model, split, e2e = measure(fast, ("model_only", "model_split", "end_to_end"), n_calls, n_warmup, rounds)
@@ -329,11 +339,13 @@ def main() -> None:
         del dp
 
     summary = {
-        k: {"model_only": summarize(model[k]["total"]),
+        k: {
+            "model_only": summarize(model[k]["total"]),
             "end_to_end": summarize(e2e[k]["total"]),
             "stages": {s: summarize(v) for s, v in e2e[k].items() if s != "total"},
             "model_split": {s: summarize(v) for s, v in split[k].items()} if k in split else None,
-            **counts[k]}
+            **counts[k],
+        }
         for k in names
     }
 
@@ -344,18 +356,26 @@ def main() -> None:
     dp_keys = [k for k in ("diffusion_ddpm_100", "diffusion_ddim_10") if k in summary]
 
     # Table 1: totals and ratios.
-    headers = ["Policy", "Model only median (ms)", "p90", "End to end median (ms)", "p90",
-               "Reference-2 / this (e2e)"] + [f"{names[k].split(',')[1].strip()} DP / this (e2e)" for k in dp_keys] \
+    headers = (
+        ["Policy", "Model only median (ms)", "p90", "End to end median (ms)", "p90", "Reference-2 / this (e2e)"]
+        + [f"{names[k].split(',')[1].strip()} DP / this (e2e)" for k in dp_keys]
         + ["Calls (warm-up)"]
+    )
     rows = []
     for k in names:
         variant = "base" if "base" in k else "tiny"
         ref_ratio = med(ref_key[variant], "end_to_end") / med(k, "end_to_end") if not k.startswith("diff") else None
-        row = [names[k], fmt(med(k, "model_only")), fmt(summary[k]["model_only"]["p90_ms"]),
-               fmt(med(k, "end_to_end")), fmt(summary[k]["end_to_end"]["p90_ms"]),
-               f"{ref_ratio:.2f}x" if ref_ratio else "-"]
-        row += ["-" if k.startswith("diff") else f"{med(d, 'end_to_end') / med(k, 'end_to_end'):,.0f}x"
-                for d in dp_keys]
+        row = [
+            names[k],
+            fmt(med(k, "model_only")),
+            fmt(summary[k]["model_only"]["p90_ms"]),
+            fmt(med(k, "end_to_end")),
+            fmt(summary[k]["end_to_end"]["p90_ms"]),
+            f"{ref_ratio:.2f}x" if ref_ratio else "-",
+        ]
+        row += [
+            "-" if k.startswith("diff") else f"{med(d, 'end_to_end') / med(k, 'end_to_end'):,.0f}x" for d in dp_keys
+        ]
         row.append(f"{summary[k]['calls']} ({summary[k]['warmup']})")
         rows.append(row)
     table1 = md_table(headers, rows)
@@ -366,10 +386,14 @@ def main() -> None:
     for k in names:
         st = summary[k]["stages"]
         sp = summary[k]["model_split"]
-        rows2.append([names[k]] + [fmt(st[s]["median_ms"], 3) if s in st else "-" for s in stage_names]
-                     + ([fmt(sp["encode"]["median_ms"], 3), fmt(sp["denoise"]["median_ms"], 3)] if sp else ["-", "-"]))
-    table2 = md_table(["Policy"] + [f"{s} (ms)" for s in stage_names]
-                      + ["model: encode (ms)", "model: denoise (ms)"], rows2)
+        rows2.append(
+            [names[k]]
+            + [fmt(st[s]["median_ms"], 3) if s in st else "-" for s in stage_names]
+            + ([fmt(sp["encode"]["median_ms"], 3), fmt(sp["denoise"]["median_ms"], 3)] if sp else ["-", "-"])
+        )
+    table2 = md_table(
+        ["Policy"] + [f"{s} (ms)" for s in stage_names] + ["model: encode (ms)", "model: denoise (ms)"], rows2
+    )
 
     # Headline ratios (medians, same run).
     heads = {}
@@ -395,20 +419,29 @@ def main() -> None:
         "DDPM steps and 20 PocketDP3-tiny calls; its model-only time is the sampling stage of those "
         "end-to-end calls. Random weights "
         "(latency does not depend on them); the reference runs the weights of our policy.\n\n"
-        + table1 + "\n\nStage breakdown, medians of the end-to-end calls (ms); the last two columns split the "
+        + table1
+        + "\n\nStage breakdown, medians of the end-to-end calls (ms); the last two columns split the "
         "model-only call into observation encoding and DDIM denoising (separate calls). For the reference, "
         "'sampling' includes its own normaliser.\n\n" + table2 + "\n\nHeadline ratios (median over median, same "
         "run; >1 means PocketDP3 is faster):\n\n" + head_lines
     )
     if tracer_times:
-        head_lines += (f"\n\nPocketDP3-tiny (2 steps) end to end, {len(tracer_times)} calls timed between the "
-                       f"DiffusionPolicy calls: median {fmt(tr['median_ms'])} ms, p90 {fmt(tr['p90_ms'])} ms (a check "
-                       "on load drift while the slow rows ran).")
-    data = {"tracer_tiny_2_e2e_between_dp": summarize(tracer_times) if tracer_times else None,
-            "n_points_in_crop": n_in_crop, "rounds": rounds, "results": summary, "names": names,
-            "headline_ratios": heads}
-    write_results(args, "latency", "Inference latency, batch 1, one action chunk", body, data, machine,
-        per_cpu_class=True)
+        head_lines += (
+            f"\n\nPocketDP3-tiny (2 steps) end to end, {len(tracer_times)} calls timed between the "
+            f"DiffusionPolicy calls: median {fmt(tr['median_ms'])} ms, p90 {fmt(tr['p90_ms'])} ms (a check "
+            "on load drift while the slow rows ran)."
+        )
+    data = {
+        "tracer_tiny_2_e2e_between_dp": summarize(tracer_times) if tracer_times else None,
+        "n_points_in_crop": n_in_crop,
+        "rounds": rounds,
+        "results": summary,
+        "names": names,
+        "headline_ratios": heads,
+    }
+    write_results(
+        args, "latency", "Inference latency, batch 1, one action chunk", body, data, machine, per_cpu_class=True
+    )
 
 
 if __name__ == "__main__":

@@ -66,14 +66,32 @@ def successes_of(eval_info: dict) -> tuple[int, int]:
 DDIM_VARIANTS = ("textbook", "legacy")
 
 
-def evaluate(ckpt: Path, env_type: str, task: str, nfe: int, episodes: int, batch_size: int, seed: int,
-             device: str, out: Path, ddim_variant: str = "textbook") -> dict:
+def evaluate(
+    ckpt: Path,
+    env_type: str,
+    task: str,
+    nfe: int,
+    episodes: int,
+    batch_size: int,
+    seed: int,
+    device: str,
+    out: Path,
+    ddim_variant: str = "textbook",
+) -> dict:
     """One stock lerobot-eval run; returns {successes, episodes, rate, ci_low, ci_high, seconds}.
 
     A cell finished before with the same arguments (``out / "cell.json"``) is returned without running again.
     """
-    asked = {"checkpoint": str(ckpt), "env_type": env_type, "task": task, "nfe": nfe, "episodes": episodes,
-             "seed": seed, "device": device, "ddim_variant": ddim_variant}
+    asked = {
+        "checkpoint": str(ckpt),
+        "env_type": env_type,
+        "task": task,
+        "nfe": nfe,
+        "episodes": episodes,
+        "seed": seed,
+        "device": device,
+        "ddim_variant": ddim_variant,
+    }
     done = out / "cell.json"
     if done.is_file():
         cell = json.loads(done.read_text())
@@ -82,10 +100,20 @@ def evaluate(ckpt: Path, env_type: str, task: str, nfe: int, episodes: int, batc
     if out.exists():
         shutil.rmtree(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", f"--policy.device={device}",
-           f"--policy.num_inference_steps={nfe}", f"--policy.ddim_variant={ddim_variant}", f"--env.type={env_type}",
-           f"--env.task={task}", f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}",
-           "--eval.use_async_envs=false", f"--seed={seed}", f"--output_dir={out}"]
+    cmd = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={ckpt}",
+        f"--policy.device={device}",
+        f"--policy.num_inference_steps={nfe}",
+        f"--policy.ddim_variant={ddim_variant}",
+        f"--env.type={env_type}",
+        f"--env.task={task}",
+        f"--eval.n_episodes={episodes}",
+        f"--eval.batch_size={batch_size}",
+        "--eval.use_async_envs=false",
+        f"--seed={seed}",
+        f"--output_dir={out}",
+    ]
     if env_type.endswith("_pointcloud"):
         cmd.append("--env.use_pixels=false")  # the point-cloud policy reads no image
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
@@ -120,15 +148,21 @@ def table(results: dict[str, dict[str, dict[int, dict]]], nfes: list[int], varia
         for task in tasks:
             for v in variants:
                 r = results[task].get(v, {}).get(k)
-                cells.append("not run" if r is None else
-                             f"{100 * r['rate']:.1f}% [{100 * r['ci_low']:.1f}, {100 * r['ci_high']:.1f}]")
+                cells.append(
+                    "not run"
+                    if r is None
+                    else f"{100 * r['rate']:.1f}% [{100 * r['ci_low']:.1f}, {100 * r['ci_high']:.1f}]"
+                )
             cells.append(_paper(task, k))
         for v in variants:
             rates = [results[t][v][k]["rate"] for t in tasks if k in results[t].get(v, {})]
             cells.append(f"{100 * sum(rates) / len(rates):.1f}%" if len(rates) == len(tasks) else "-")
         rows.append([str(k), *cells])
-    headers = (["NFE"] + [h for t in tasks for h in [*(f"{t}, {v}" for v in variants), f"{t} (paper)"]]
-               + [f"avg, {v}" for v in variants])
+    headers = (
+        ["NFE"]
+        + [h for t in tasks for h in [*(f"{t}, {v}" for v in variants), f"{t} (paper)"]]
+        + [f"avg, {v}" for v in variants]
+    )
     return md_table(headers, rows)
 
 
@@ -150,16 +184,28 @@ def parse_runs(values: list[str]) -> dict[str, Path]:
 def main() -> None:
     p = base_parser(__doc__.split("\n\n")[0])
     p.add_argument("--env-type", default="adroit_pointcloud", help="LeRobot env type (default adroit_pointcloud)")
-    p.add_argument("--run", action="append", default=[], metavar="TASK=CHECKPOINT_DIR",
-                   help="a task and its trained checkpoint (repeat per task)")
+    p.add_argument(
+        "--run",
+        action="append",
+        default=[],
+        metavar="TASK=CHECKPOINT_DIR",
+        help="a task and its trained checkpoint (repeat per task)",
+    )
     p.add_argument("--nfe", default="1,2,5,10", help="comma-separated numbers of DDIM steps (default 1,2,5,10)")
-    p.add_argument("--ddim-variants", default="textbook,legacy",
-                   help="comma-separated DDIM step variants, side by side (default textbook,legacy)")
+    p.add_argument(
+        "--ddim-variants",
+        default="textbook,legacy",
+        help="comma-separated DDIM step variants, side by side (default textbook,legacy)",
+    )
     p.add_argument("--note", default="", help="a sentence for the results header (e.g. how the checkpoints were made)")
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per cell (paper: 5000)")
     p.add_argument("--batch-size", type=int, default=50, help="envs stepped together by lerobot-eval")
-    p.add_argument("--start-seed", type=int, default=100_000,
-                   help="first evaluation-stream seed (default 100000: far from lerobot-train's evaluations)")
+    p.add_argument(
+        "--start-seed",
+        type=int,
+        default=100_000,
+        help="first evaluation-stream seed (default 100000: far from lerobot-train's evaluations)",
+    )
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "nfe", help="lerobot-eval output folders")
     args = p.parse_args()
     runs = parse_runs(args.run)
@@ -183,15 +229,31 @@ def main() -> None:
             f"{args.start_seed}-{args.start_seed + args.episodes - 1}, the same scenes for every cell), stock "
             f"lerobot-eval; 95% Wilson intervals in brackets.\n\n" + table(results, nfes, variants)
         )
-        write_results(args, "nfe", "NFE study", body,
-                      {"results": results, "env_type": args.env_type, "ddim_variants": variants}, machine)
+        write_results(
+            args,
+            "nfe",
+            "NFE study",
+            body,
+            {"results": results, "env_type": args.env_type, "ddim_variants": variants},
+            machine,
+        )
 
     for task, ckpt in runs.items():
         for k in nfes:
             for v in variants:
                 out = args.work / (args.tag or args.device) / task / v / f"nfe{k}"
-                r = evaluate(ckpt, args.env_type, task, k, args.episodes, min(args.batch_size, args.episodes),
-                             args.start_seed, args.device, out, v)
+                r = evaluate(
+                    ckpt,
+                    args.env_type,
+                    task,
+                    k,
+                    args.episodes,
+                    min(args.batch_size, args.episodes),
+                    args.start_seed,
+                    args.device,
+                    out,
+                    v,
+                )
                 results[task][v][k] = {**r, "checkpoint": str(ckpt)}
                 print(f"{task} {v} NFE {k}: {r['successes']}/{r['episodes']} in {r['seconds']:.0f} s", flush=True)
                 write()

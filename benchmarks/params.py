@@ -44,9 +44,11 @@ def main() -> None:
     for variant in ("tiny", "base"):
         policy = PocketDP3Policy(pocketdp3_config(variant))
         n = count_parameters(policy)
-        parts = {"point encoder": count_params(policy.model.obs_encoder.pointcloud),
-                 "state encoder": count_params(policy.model.obs_encoder.state),
-                 "mixer": count_params(policy.model.mixer)}
+        parts = {
+            "point encoder": count_params(policy.model.obs_encoder.pointcloud),
+            "state encoder": count_params(policy.model.obs_encoder.state),
+            "mixer": count_params(policy.model.mixer),
+        }
         data[f"pocketdp3_{variant}"] = {"params": n, "parts": parts}
         ref = ReferencePocketDP3(spec_from_config(policy.config))
         data[f"reference_{variant}"] = {"params": count_params(ref)}
@@ -55,34 +57,52 @@ def main() -> None:
 
     dp = DiffusionPolicy(diffusion_config())
     n_dp = count_params(dp)
-    dp_parts = {"ResNet-18 image encoder": count_params(dp.diffusion.rgb_encoder),
-                "1-D conv U-Net": count_params(dp.diffusion.unet)}
+    dp_parts = {
+        "ResNet-18 image encoder": count_params(dp.diffusion.rgb_encoder),
+        "1-D conv U-Net": count_params(dp.diffusion.unet),
+    }
     cfg = dp.config
-    dp_name = (f"LeRobot DiffusionPolicy (ResNet-18, down_dims {list(cfg.down_dims)}, horizon {cfg.horizon})")
-    data["diffusion_policy"] = {"params": n_dp, "parts": dp_parts,
-                                "config": {"down_dims": list(cfg.down_dims), "horizon": cfg.horizon,
-                                           "n_obs_steps": cfg.n_obs_steps, "n_action_steps": cfg.n_action_steps,
-                                           "vision_backbone": cfg.vision_backbone}}
+    dp_name = f"LeRobot DiffusionPolicy (ResNet-18, down_dims {list(cfg.down_dims)}, horizon {cfg.horizon})"
+    data["diffusion_policy"] = {
+        "params": n_dp,
+        "parts": dp_parts,
+        "config": {
+            "down_dims": list(cfg.down_dims),
+            "horizon": cfg.horizon,
+            "n_obs_steps": cfg.n_obs_steps,
+            "n_action_steps": cfg.n_action_steps,
+            "vision_backbone": cfg.vision_backbone,
+        },
+    }
     rows.append((dp_name, n_dp, dp_parts))
 
     tiny = data["pocketdp3_tiny"]["params"]
     base = data["pocketdp3_base"]["params"]
     table = md_table(
         ["Model", "Parameters", "vs PocketDP3-tiny", "as % of DiffusionPolicy", "Parts"],
-        [(name, fmt(n), f"{n / tiny:.2f}x", f"{100 * n / n_dp:.3f}%", _by_part(parts) if parts else "")
-         for name, n, parts in rows],
+        [
+            (name, fmt(n), f"{n / tiny:.2f}x", f"{100 * n / n_dp:.3f}%", _by_part(parts) if parts else "")
+            for name, n, parts in rows
+        ],
     )
-    ratios = {"dp_over_tiny": n_dp / tiny, "dp_over_base": n_dp / base,
-              "tiny_percent_of_dp": 100 * tiny / n_dp, "base_percent_of_dp": 100 * base / n_dp,
-              "reference_equals_ours": all(data[f"reference_{v}"]["params"] == data[f"pocketdp3_{v}"]["params"]
-                                           for v in ("tiny", "base"))}
+    ratios = {
+        "dp_over_tiny": n_dp / tiny,
+        "dp_over_base": n_dp / base,
+        "tiny_percent_of_dp": 100 * tiny / n_dp,
+        "base_percent_of_dp": 100 * base / n_dp,
+        "reference_equals_ours": all(
+            data[f"reference_{v}"]["params"] == data[f"pocketdp3_{v}"]["params"] for v in ("tiny", "base")
+        ),
+    }
     data["ratios"] = ratios
-    body = (table + "\n\n"
-            f"DiffusionPolicy has {ratios['dp_over_tiny']:.0f}x the parameters of PocketDP3-tiny and "
-            f"{ratios['dp_over_base']:.0f}x those of PocketDP3-base (tiny is {ratios['tiny_percent_of_dp']:.2f}% "
-            f"of it, base {ratios['base_percent_of_dp']:.2f}%). Trainable parameters only; PocketDP3's EMA copy "
-            "is not counted. The reference network has exactly our parameter count: "
-            f"{ratios['reference_equals_ours']}.")
+    body = (
+        table + "\n\n"
+        f"DiffusionPolicy has {ratios['dp_over_tiny']:.0f}x the parameters of PocketDP3-tiny and "
+        f"{ratios['dp_over_base']:.0f}x those of PocketDP3-base (tiny is {ratios['tiny_percent_of_dp']:.2f}% "
+        f"of it, base {ratios['base_percent_of_dp']:.2f}%). Trainable parameters only; PocketDP3's EMA copy "
+        "is not counted. The reference network has exactly our parameter count: "
+        f"{ratios['reference_equals_ours']}."
+    )
     write_results(args, "params", "Parameter counts (MetaWorld shapes)", body, data, machine, per_cpu_class=True)
 
 

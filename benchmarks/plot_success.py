@@ -44,8 +44,13 @@ def main() -> None:
         rates = [r["success"] for r in rs]
         mean = statistics.mean(rates)
         yerr = [[mean - min(rates)], [max(rates) - mean]]
-        style = {"color": COLORS.get(policy, "gray"), "marker": MARKERS.get(budget.split(":")[0], "^"),
-                 "markersize": 7, "capsize": 3, "linestyle": "none"}
+        style = {
+            "color": COLORS.get(policy, "gray"),
+            "marker": MARKERS.get(budget.split(":")[0], "^"),
+            "markersize": 7,
+            "capsize": 3,
+            "linestyle": "none",
+        }
         label = f"{rs[0]['label']}, {budget}, {dataset}, {len(rs)} task{'s' if len(rs) > 1 else ''}"
         ax1.errorbar(rs[0]["params"], mean, yerr=yerr, label=label, **style)
         key = LATENCY_KEY.get(policy)
@@ -58,15 +63,24 @@ def main() -> None:
     ax2.set_xlabel("one action chunk, batch 1, end to end (ms, CPU)")
     missing = sorted({r["policy"] for r in records if LATENCY_KEY.get(r["policy"]) not in latency})
     if missing:
-        ax2.text(0.98, 0.95, "latency not measured: " + ", ".join(missing), transform=ax2.transAxes,
-                 ha="right", va="top", fontsize=7)
+        ax2.text(
+            0.98,
+            0.95,
+            "latency not measured: " + ", ".join(missing),
+            transform=ax2.transAxes,
+            ha="right",
+            va="top",
+            fontsize=7,
+        )
     for ax in (ax1, ax2):
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
     tasks = sorted({r["task"] for r in records})
     ax1.set_ylabel("lerobot-eval success (%), task mean")
-    fig.suptitle(f"{', '.join(tasks)}: success ({records[0]['n_episodes']} episodes per task) against size and "
-                 "latency", fontsize=9)
+    fig.suptitle(
+        f"{', '.join(tasks)}: success ({records[0]['n_episodes']} episodes per task) against size and latency",
+        fontsize=9,
+    )
     fig.legend(loc="lower center", ncol=1, fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0.32, 1, 1))
     args.out.parent.mkdir(parents=True, exist_ok=True)

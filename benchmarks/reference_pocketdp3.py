@@ -69,8 +69,13 @@ class PointNetEncoderXYZ(nn.Module):
 class DP3Encoder(nn.Module):
     """{'point_cloud': (B, N, 3), 'agent_pos': (B, S)} -> (B, out_channel + state_mlp_size[-1])."""
 
-    def __init__(self, state_dim: int, out_channel: int = 64, state_mlp_size: tuple[int, ...] = (64, 64),
-                 pointnet_channels: tuple[int, ...] = (64, 128, 256)):
+    def __init__(
+        self,
+        state_dim: int,
+        out_channel: int = 64,
+        state_mlp_size: tuple[int, ...] = (64, 64),
+        pointnet_channels: tuple[int, ...] = (64, 128, 256),
+    ):
         super().__init__()
         self.extractor = PointNetEncoderXYZ(3, out_channel, pointnet_channels)
         self.state_mlp = nn.Sequential(*build_mlp(state_dim, state_mlp_size[-1], list(state_mlp_size[:-1])))
@@ -118,11 +123,11 @@ class DiMBlock(nn.Module):
         self.norm1 = nn.LayerNorm(hidden_dim)
         self.norm2 = nn.LayerNorm(hidden_dim)
         # The official temporal MLP widens the horizon by a fixed 4, whatever mlp_ratio is.
-        self.mlp_spatial = nn.Sequential(nn.Linear(spatial_dim, 4 * spatial_dim), nn.SiLU(),
-                                         nn.Linear(4 * spatial_dim, spatial_dim))
+        self.mlp_spatial = nn.Sequential(
+            nn.Linear(spatial_dim, 4 * spatial_dim), nn.SiLU(), nn.Linear(4 * spatial_dim, spatial_dim)
+        )
         self.mlp_channel = nn.Sequential(nn.Linear(hidden_dim, mlp_dim), nn.SiLU(), nn.Linear(mlp_dim, hidden_dim))
-        self.t_modulator = nn.Sequential(nn.Linear(hidden_dim, mlp_dim), nn.SiLU(),
-                                         nn.Linear(mlp_dim, 3 * hidden_dim))
+        self.t_modulator = nn.Sequential(nn.Linear(hidden_dim, mlp_dim), nn.SiLU(), nn.Linear(mlp_dim, 3 * hidden_dim))
 
     def forward(self, x: Tensor, bias: Tensor) -> Tensor:
         c = bias.squeeze(1)  # (B, D)
@@ -136,8 +141,16 @@ class DiMBlock(nn.Module):
 class DiffusionMixer(nn.Module):
     """sample (B, T, Da), timestep (B,) or scalar, global_cond (B, G) -> prediction (B, T, Da)."""
 
-    def __init__(self, input_dim: int, horizon: int, hidden_dim: int, depth: int = 4, mlp_ratio: int = 4,
-                 diffusion_step_embed_dim: int = 64, global_cond_dim: int | None = None):
+    def __init__(
+        self,
+        input_dim: int,
+        horizon: int,
+        hidden_dim: int,
+        depth: int = 4,
+        mlp_ratio: int = 4,
+        diffusion_step_embed_dim: int = 64,
+        global_cond_dim: int | None = None,
+    ):
         super().__init__()
         e = diffusion_step_embed_dim
         self.input_proj = nn.Linear(input_dim, hidden_dim)
@@ -145,9 +158,7 @@ class DiffusionMixer(nn.Module):
         self.time_embed = nn.Sequential(SinusoidalPosEmb(e), nn.Linear(e, 4 * e), nn.SiLU(), nn.Linear(4 * e, e))
         self.time_proj = nn.Linear(e, hidden_dim)
         self.global_cond_proj = nn.Linear(global_cond_dim, hidden_dim) if global_cond_dim is not None else None
-        self.blocks = nn.ModuleList(
-            [DiMBlock(horizon, hidden_dim, hidden_dim * mlp_ratio) for _ in range(depth)]
-        )
+        self.blocks = nn.ModuleList([DiMBlock(horizon, hidden_dim, hidden_dim * mlp_ratio) for _ in range(depth)])
 
     def _timesteps(self, timestep: Tensor | int | float, batch: int, device: torch.device) -> Tensor:
         if not torch.is_tensor(timestep):
@@ -156,8 +167,7 @@ class DiffusionMixer(nn.Module):
             timestep = timestep[None]
         return timestep.to(device).expand(batch)
 
-    def condition_bias(self, sample: Tensor, timestep: Tensor | int | float,
-                       global_cond: Tensor | None) -> Tensor:
+    def condition_bias(self, sample: Tensor, timestep: Tensor | int | float, global_cond: Tensor | None) -> Tensor:
         """(B, 1, D): projected time embedding plus projected observation condition."""
         t = self._timesteps(timestep, sample.shape[0], sample.device)
         bias = self.time_proj(self.time_embed(t))[:, None, :]
@@ -231,9 +241,16 @@ class ReferenceSpec:
 
 def make_ddim(spec: ReferenceSpec) -> DDIMScheduler:
     """The official noise scheduler config (pocket_dp3.yaml)."""
-    return DDIMScheduler(num_train_timesteps=spec.num_train_timesteps, beta_start=0.0001, beta_end=0.02,
-                         beta_schedule=spec.beta_schedule, clip_sample=True, set_alpha_to_one=True,
-                         steps_offset=0, prediction_type=spec.prediction_type)
+    return DDIMScheduler(
+        num_train_timesteps=spec.num_train_timesteps,
+        beta_start=0.0001,
+        beta_end=0.02,
+        beta_schedule=spec.beta_schedule,
+        clip_sample=True,
+        set_alpha_to_one=True,
+        steps_offset=0,
+        prediction_type=spec.prediction_type,
+    )
 
 
 class ReferencePocketDP3(nn.Module):
@@ -242,11 +259,15 @@ class ReferencePocketDP3(nn.Module):
     def __init__(self, spec: ReferenceSpec):
         super().__init__()
         self.spec = spec
-        self.obs_encoder = DP3Encoder(spec.state_dim, spec.encoder_output_dim, spec.state_mlp_size,
-                                      spec.pointnet_channels)
+        self.obs_encoder = DP3Encoder(
+            spec.state_dim, spec.encoder_output_dim, spec.state_mlp_size, spec.pointnet_channels
+        )
         self.model = DiffusionMixer(
-            input_dim=spec.action_dim, horizon=spec.horizon, hidden_dim=spec.mlp_hidden_dim,
-            depth=spec.mlp_depth, mlp_ratio=spec.mlp_mlp_ratio,
+            input_dim=spec.action_dim,
+            horizon=spec.horizon,
+            hidden_dim=spec.mlp_hidden_dim,
+            depth=spec.mlp_depth,
+            mlp_ratio=spec.mlp_mlp_ratio,
             diffusion_step_embed_dim=spec.diffusion_step_embed_dim,
             global_cond_dim=self.obs_encoder.output_shape() * spec.n_obs_steps,
         )
@@ -261,8 +282,9 @@ class ReferencePocketDP3(nn.Module):
         return self.obs_encoder(flat).reshape(b, -1)
 
     @torch.no_grad()
-    def conditional_sample(self, global_cond: Tensor, noise: Tensor | None = None,
-                           generator: torch.Generator | None = None) -> Tensor:
+    def conditional_sample(
+        self, global_cond: Tensor, noise: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
         """DDIM loop: (B, G) condition -> normalised trajectory (B, T, Da)."""
         shape = (global_cond.shape[0], self.spec.horizon, self.spec.action_dim)
         if noise is None:
@@ -291,8 +313,9 @@ class ReferencePocketDP3(nn.Module):
         nactions = self.normalizer.normalize({"action": batch["action"]})["action"]
         global_cond = self.global_condition(nobs)
         noise = torch.randn(nactions.shape, device=nactions.device)
-        timesteps = torch.randint(0, self.noise_scheduler.config.num_train_timesteps, (nactions.shape[0],),
-                                  device=nactions.device).long()
+        timesteps = torch.randint(
+            0, self.noise_scheduler.config.num_train_timesteps, (nactions.shape[0],), device=nactions.device
+        ).long()
         noisy = self.noise_scheduler.add_noise(nactions, noise, timesteps)
         pred = self.model(noisy, timesteps, global_cond=global_cond)
         target = nactions if self.spec.prediction_type == "sample" else noise
@@ -307,13 +330,22 @@ class ReferencePocketDP3(nn.Module):
 def spec_from_config(config) -> ReferenceSpec:
     """ReferenceSpec with the sizes of a PocketDP3Config (xyz-only point clouds)."""
     return ReferenceSpec(
-        action_dim=config.action_feature.shape[0], state_dim=config.robot_state_feature.shape[0],
-        horizon=config.horizon, n_obs_steps=config.n_obs_steps, n_action_steps=config.n_action_steps,
-        mlp_hidden_dim=config.hidden_size, mlp_depth=config.num_blocks, mlp_mlp_ratio=config.mlp_ratio,
-        diffusion_step_embed_dim=config.timestep_embed_dim, encoder_output_dim=config.encoder_output_dim,
-        state_mlp_size=tuple(config.state_mlp_dims), pointnet_channels=tuple(config.pointnet_hidden_dims),
-        num_train_timesteps=config.num_train_timesteps, num_inference_steps=config.num_inference_steps,
-        beta_schedule=config.beta_schedule, prediction_type=config.prediction_type,
+        action_dim=config.action_feature.shape[0],
+        state_dim=config.robot_state_feature.shape[0],
+        horizon=config.horizon,
+        n_obs_steps=config.n_obs_steps,
+        n_action_steps=config.n_action_steps,
+        mlp_hidden_dim=config.hidden_size,
+        mlp_depth=config.num_blocks,
+        mlp_mlp_ratio=config.mlp_ratio,
+        diffusion_step_embed_dim=config.timestep_embed_dim,
+        encoder_output_dim=config.encoder_output_dim,
+        state_mlp_size=tuple(config.state_mlp_dims),
+        pointnet_channels=tuple(config.pointnet_hidden_dims),
+        num_train_timesteps=config.num_train_timesteps,
+        num_inference_steps=config.num_inference_steps,
+        beta_schedule=config.beta_schedule,
+        prediction_type=config.prediction_type,
     )
 
 
@@ -343,8 +375,9 @@ def key_map(num_blocks: int, n_pointnet_layers: int = 3, n_state_layers: int = 2
     return m
 
 
-def convert_state_dict(ours: dict[str, Tensor], num_blocks: int, n_pointnet_layers: int = 3,
-                       n_state_layers: int = 2) -> dict[str, Tensor]:
+def convert_state_dict(
+    ours: dict[str, Tensor], num_blocks: int, n_pointnet_layers: int = 3, n_state_layers: int = 2
+) -> dict[str, Tensor]:
     """PocketDP3Model state dict -> ReferencePocketDP3 state dict (network only). Fails on any unmapped key."""
     prefixes = key_map(num_blocks, n_pointnet_layers, n_state_layers)
     out = {}
@@ -364,15 +397,19 @@ def reference_from_policy(policy, use_ema: bool = True, dataset_stats: dict | No
     config = policy.config
     ref = ReferencePocketDP3(spec_from_config(config))
     source = policy.ema if (use_ema and policy.ema is not None) else policy.model
-    state = convert_state_dict(source.state_dict(), config.num_blocks, len(config.pointnet_hidden_dims),
-                               len(config.state_mlp_dims))
+    state = convert_state_dict(
+        source.state_dict(), config.num_blocks, len(config.pointnet_hidden_dims), len(config.state_mlp_dims)
+    )
     missing, unexpected = ref.load_state_dict(state, strict=False)
     missing = [k for k in missing if not k.startswith("normalizer.")]
     if missing or unexpected:
         raise KeyError(f"weights do not fit the reference: missing {missing}, unexpected {unexpected}")
     if dataset_stats is not None:
-        for ours_key, ref_key in (("observation.pointcloud", "point_cloud"), ("observation.state", "agent_pos"),
-                                  ("action", "action")):
+        for ours_key, ref_key in (
+            ("observation.pointcloud", "point_cloud"),
+            ("observation.state", "agent_pos"),
+            ("action", "action"),
+        ):
             if ours_key in dataset_stats:
                 s = dataset_stats[ours_key]
                 ref.normalizer.fit_min_max(ref_key, torch.as_tensor(s["min"]), torch.as_tensor(s["max"]))

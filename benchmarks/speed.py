@@ -93,8 +93,9 @@ def training_flops_per_sample(policy, batch) -> float:
     return counter.get_total_flops() / batch[OBS_STATE].shape[0]
 
 
-def bench_training(device, batch_sizes, rounds: int, per_round: int, warmup: int, amp: bool,
-                   threads: int) -> tuple[list, dict]:
+def bench_training(
+    device, batch_sizes, rounds: int, per_round: int, warmup: int, amp: bool, threads: int
+) -> tuple[list, dict]:
     rows, data = [], {}
     precision = precision_name(amp)
     for bs in batch_sizes:
@@ -136,14 +137,25 @@ def bench_training(device, batch_sizes, rounds: int, per_round: int, warmup: int
         for name, ts in times.items():
             med = statistics.median(ts)
             gflops = flops * bs / med / 1e9 if name == "new" else None
-            data[f"bs{bs}_{name}"] = {"batch_size": bs, "step": summarize(ts), "samples_per_s": bs / med,
-                                      "vs_today": base / med, "precision": precision}
+            data[f"bs{bs}_{name}"] = {
+                "batch_size": bs,
+                "step": summarize(ts),
+                "samples_per_s": bs / med,
+                "vs_today": base / med,
+                "precision": precision,
+            }
             if gflops is not None:
-                data[f"bs{bs}_{name}"] |= {"flops_per_sample": flops, "gflops": gflops, "peak_gflops": peak,
-                                           "peak_fraction": gflops / peak if peak else None, "peak_from": how}
+                data[f"bs{bs}_{name}"] |= {
+                    "flops_per_sample": flops,
+                    "gflops": gflops,
+                    "peak_gflops": peak,
+                    "peak_fraction": gflops / peak if peak else None,
+                    "peak_from": how,
+                }
             peak_txt = f"{gflops:.0f} GFLOP/s, {gflops / peak:.0%} of {peak:.0f}" if gflops and peak else "-"
-            rows.append([name, bs, precision, fmt(1000 * med), fmt(bs / med, 1), f"{base / med:.2f}x", peak_txt,
-                         len(ts)])
+            rows.append(
+                [name, bs, precision, fmt(1000 * med), fmt(bs / med, 1), f"{base / med:.2f}x", peak_txt, len(ts)]
+            )
     return rows, data
 
 
@@ -155,12 +167,30 @@ def bench_training(device, batch_sizes, rounds: int, per_round: int, warmup: int
 class LatencyRunner:
     """One implementation's batch-1 calls: model only and end to end (depth -> actions), with stages."""
 
-    def __init__(self, name: str, baseline: str, policy, fused: bool, pipe, depth, stats, device,
-                 amp: bool = False, via_select: bool = False):
+    def __init__(
+        self,
+        name: str,
+        baseline: str,
+        policy,
+        fused: bool,
+        pipe,
+        depth,
+        stats,
+        device,
+        amp: bool = False,
+        via_select: bool = False,
+    ):
         from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
 
-        self.name, self.baseline, self.policy, self.fused, self.pipe, self.depth, self.device = \
-            name, baseline, policy.eval(), fused, pipe, depth, device
+        self.name, self.baseline, self.policy, self.fused, self.pipe, self.depth, self.device = (
+            name,
+            baseline,
+            policy.eval(),
+            fused,
+            pipe,
+            depth,
+            device,
+        )
         self.amp = amp
         # via_select: every call goes through select_action with n_action_steps=1, so each is a chunk step whose
         # previous observation was encoded in the call before (what select_action keeps), not the stacked batch
@@ -189,16 +219,18 @@ class LatencyRunner:
         if self.fused:
             return self.pipe.world_points_in_box(self.depth)
         p = self.pipe
-        return pointcloud_today.crop_to_box(pointcloud_today.depth_to_world_points(self.depth, p.intrinsics, p.pose,
-                                                                                   p.rays), p.box)
+        return pointcloud_today.crop_to_box(
+            pointcloud_today.depth_to_world_points(self.depth, p.intrinsics, p.pose, p.rays), p.box
+        )
 
     def _sampled(self, cropped):
         """(K, 3) -> (N, 3) by the new or today's farthest point sampling."""
         if self.fused:
             return self.pipe.sample(cropped)
         p = self.pipe
-        return pointcloud_today.sample_fixed_size(cropped, p.n_points, min_points=p.min_points, box=p.box,
-                                                  h=p.fps_tree_height)
+        return pointcloud_today.sample_fixed_size(
+            cropped, p.n_points, min_points=p.min_points, box=p.box, h=p.fps_tree_height
+        )
 
     def end_to_end(self) -> dict[str, float]:
         sw = Stopwatch(self.device)
@@ -217,7 +249,6 @@ class LatencyRunner:
         self.post(chunk).numpy()
         sw.lap("unnormalise")
         return sw.stages
-
 
     def episode_step(self) -> tuple[str, dict[str, float]]:
         """One control step through `select_action`, as lerobot-eval runs it: depth -> points -> preprocessor ->
@@ -260,44 +291,110 @@ def bench_latency(device, n_calls: int, n_warmup: int, rounds: int, amp: bool) -
         base = f"today, {variant}"
         runners.append(LatencyRunner(base, base, old, False, pipe, depth, stats, device))
         runners.append(LatencyRunner(f"new, {variant}", base, new, True, pipe, depth, stats, device))
-        runners.append(LatencyRunner(f"new, {variant}, compiled (--policy.inference_backend=compile)", base,
-                                     _compiled(new), True, pipe, depth, stats, device))
+        runners.append(
+            LatencyRunner(
+                f"new, {variant}, compiled (--policy.inference_backend=compile)",
+                base,
+                _compiled(new),
+                True,
+                pipe,
+                depth,
+                stats,
+                device,
+            )
+        )
         if variant == "tiny":
             fast_fps = replace(pipe, fps_search_height=4)  # the same start point, a height-4 search tree
-            runners.append(LatencyRunner(f"new, {variant}, FPS search height 4 (same start)", base,
-                                         copy.deepcopy(new), True, fast_fps, depth, stats, device))
-            runners.append(LatencyRunner(f"new, {variant}, compiled, FPS search height 4 (same start)", base,
-                                         _compiled(new), True, fast_fps, depth, stats, device))
+            runners.append(
+                LatencyRunner(
+                    f"new, {variant}, FPS search height 4 (same start)",
+                    base,
+                    copy.deepcopy(new),
+                    True,
+                    fast_fps,
+                    depth,
+                    stats,
+                    device,
+                )
+            )
+            runners.append(
+                LatencyRunner(
+                    f"new, {variant}, compiled, FPS search height 4 (same start)",
+                    base,
+                    _compiled(new),
+                    True,
+                    fast_fps,
+                    depth,
+                    stats,
+                    device,
+                )
+            )
             _, step1 = _pair(variant, device, n_action_steps=1)
-            for name, policy in ((f"new, {variant}, previous observation encoded", step1),
-                                 (f"new, {variant}, FPS search height 4, previous observation encoded",
-                                  copy.deepcopy(step1)),
-                                 (f"new, {variant}, compiled, FPS search height 4, previous observation encoded",
-                                  _compiled(step1))):
-                runners.append(LatencyRunner(name, base, policy, True, fast_fps if "height 4" in name else pipe,
-                                             depth, stats, device, via_select=True))
+            for name, policy in (
+                (f"new, {variant}, previous observation encoded", step1),
+                (f"new, {variant}, FPS search height 4, previous observation encoded", copy.deepcopy(step1)),
+                (f"new, {variant}, compiled, FPS search height 4, previous observation encoded", _compiled(step1)),
+            ):
+                runners.append(
+                    LatencyRunner(
+                        name,
+                        base,
+                        policy,
+                        True,
+                        fast_fps if "height 4" in name else pipe,
+                        depth,
+                        stats,
+                        device,
+                        via_select=True,
+                    )
+                )
             if amp:  # bf16 is native here: lerobot-eval autocasts an automatic-precision checkpoint
                 name = f"today, {variant}, bf16 autocast"
-                runners.append(LatencyRunner(name, name, copy.deepcopy(old), False, pipe, depth, stats, device,
-                                             amp=True))
-                runners.append(LatencyRunner(f"new, {variant}, bf16 autocast", name, copy.deepcopy(new), True, pipe,
-                                             depth, stats, device, amp=True))
+                runners.append(
+                    LatencyRunner(name, name, copy.deepcopy(old), False, pipe, depth, stats, device, amp=True)
+                )
+                runners.append(
+                    LatencyRunner(
+                        f"new, {variant}, bf16 autocast",
+                        name,
+                        copy.deepcopy(new),
+                        True,
+                        pipe,
+                        depth,
+                        stats,
+                        device,
+                        amp=True,
+                    )
+                )
     for r in runners:
         r.key = r.name
     model, e2e = measure(runners, ("model_only", "end_to_end"), n_calls, n_warmup, rounds)
-    med = {r.name: (statistics.median(model[r.name]["total"]), statistics.median(e2e[r.name]["total"]))
-           for r in runners}
+    med = {
+        r.name: (statistics.median(model[r.name]["total"]), statistics.median(e2e[r.name]["total"])) for r in runners
+    }
     rows, stage_rows, data = [], [], {}
     stage_names = ["back-project + crop", "FPS", "normalise", "sampling", "unnormalise"]
     for r in runners:
         base_m, base_e = med[r.baseline]
         m, e = med[r.name]
-        rows.append([r.name, fmt(1000 * m, 3), f"{m / base_m:.2f}x", fmt(1000 * e, 3), f"{e / base_e:.2f}x",
-                     len(model[r.name]["total"])])
+        rows.append(
+            [
+                r.name,
+                fmt(1000 * m, 3),
+                f"{m / base_m:.2f}x",
+                fmt(1000 * e, 3),
+                f"{e / base_e:.2f}x",
+                len(model[r.name]["total"]),
+            ]
+        )
         stage_rows.append([r.name] + [fmt(1000 * statistics.median(e2e[r.name][s]), 3) for s in stage_names])
-        data[r.name] = {"model_only": summarize(model[r.name]["total"]), "end_to_end": summarize(e2e[r.name]["total"]),
-                        "model_vs_today": m / base_m, "e2e_vs_today": e / base_e,
-                        "stages": {s: summarize(e2e[r.name][s]) for s in stage_names}}
+        data[r.name] = {
+            "model_only": summarize(model[r.name]["total"]),
+            "end_to_end": summarize(e2e[r.name]["total"]),
+            "model_vs_today": m / base_m,
+            "e2e_vs_today": e / base_e,
+            "stages": {s: summarize(e2e[r.name][s]) for s in stage_names},
+        }
     return rows, stage_rows, data
 
 
@@ -314,11 +411,14 @@ def bench_episode(device, n_chunks: int, rounds: int) -> tuple[list, dict]:
     for variant in ("tiny", "base"):
         old, new = _pair(variant, device)
         base = f"today, {variant}"
-        runners += [LatencyRunner(base, base, old, False, pipe, depth, stats, device),
-                    LatencyRunner(f"new, {variant}", base, new, True, pipe, depth, stats, device),
-                    LatencyRunner(f"new, {variant}, compiled", base, _compiled(new), True, pipe, depth, stats, device),
-                    LatencyRunner(f"new, {variant}, compiled, FPS search height 4", base, _compiled(new), True, fast,
-                                  depth, stats, device)]
+        runners += [
+            LatencyRunner(base, base, old, False, pipe, depth, stats, device),
+            LatencyRunner(f"new, {variant}", base, new, True, pipe, depth, stats, device),
+            LatencyRunner(f"new, {variant}, compiled", base, _compiled(new), True, pipe, depth, stats, device),
+            LatencyRunner(
+                f"new, {variant}, compiled, FPS search height 4", base, _compiled(new), True, fast, depth, stats, device
+            ),
+        ]
     cycle = runners[0].policy.config.n_action_steps
     times = {r.name: defaultdict(list) for r in runners}
     for r in runners:  # warm-up: compiles, caches
@@ -339,10 +439,21 @@ def bench_episode(device, n_chunks: int, rounds: int) -> tuple[list, dict]:
         base = statistics.median(times[r.baseline]["chunk"])
         whole = [v for k, v in t.items() if " " not in k]  # the three kinds, not their "policy" parts
         mean_step = sum(map(sum, whole)) / sum(map(len, whole))
-        rows.append([r.name, fmt(1000 * med["chunk"], 3), f"{med['chunk'] / base:.2f}x", fmt(1000 * med["history"], 3),
-                     fmt(1000 * med["queued"], 3), fmt(1000 * mean_step, 3), len(t["chunk"])])
-        data[r.name] = {k: summarize(v) for k, v in t.items()} | {"mean_step_s": mean_step,
-                                                                  "chunk_vs_today": med["chunk"] / base}
+        rows.append(
+            [
+                r.name,
+                fmt(1000 * med["chunk"], 3),
+                f"{med['chunk'] / base:.2f}x",
+                fmt(1000 * med["history"], 3),
+                fmt(1000 * med["queued"], 3),
+                fmt(1000 * mean_step, 3),
+                len(t["chunk"]),
+            ]
+        )
+        data[r.name] = {k: summarize(v) for k, v in t.items()} | {
+            "mean_step_s": mean_step,
+            "chunk_vs_today": med["chunk"] / base,
+        }
     return rows, data
 
 
@@ -396,8 +507,7 @@ def run_eval(policy, n_episodes: int, task: str, device, use_today_env: bool, am
             vec = make_env(cfg, n_episodes, use_async_envs=False)[task][0]
             t0 = time.perf_counter()
             with torch.no_grad(), torch.autocast(device_type=device.type, enabled=amp):
-                info = eval_policy(vec, policy, env_pre, env_post, pre, post, n_episodes=n_episodes,
-                                   start_seed=1000)
+                info = eval_policy(vec, policy, env_pre, env_post, pre, post, n_episodes=n_episodes, start_seed=1000)
             wall = time.perf_counter() - t0
             vec.close()
         finally:
@@ -415,13 +525,17 @@ def run_eval(policy, n_episodes: int, task: str, device, use_today_env: bool, am
 
 def bench_eval(device, n_episodes: int, task: str, amp: bool) -> tuple[list, dict]:
     old, new = _pair("tiny", device)
-    results = {"today": run_eval(old, n_episodes, task, device, True, amp=amp),
-               "new": run_eval(new, n_episodes, task, device, False, amp=amp)}
+    results = {
+        "today": run_eval(old, n_episodes, task, device, True, amp=amp),
+        "new": run_eval(new, n_episodes, task, device, False, amp=amp),
+    }
     stages = list(results["today"]["stages_s"])
     rows = []
     for name, r in results.items():
-        rows.append([name, fmt(r["wall_s"], 1), f"{r['wall_s'] / results['today']['wall_s']:.2f}x"]
-                    + [fmt(r["stages_s"][k], 1) for k in stages])
+        rows.append(
+            [name, fmt(r["wall_s"], 1), f"{r['wall_s'] / results['today']['wall_s']:.2f}x"]
+            + [fmt(r["stages_s"][k], 1) for k in stages]
+        )
     return [["Implementation", "Wall (s)", "vs today"] + [f"{k} (s)" for k in stages]] + rows, results
 
 
@@ -431,8 +545,12 @@ def main() -> None:
     parser.add_argument("--skip-train", action="store_true", help="leave out the training part")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--task", default="assembly-v3")
-    parser.add_argument("--amp", default="auto", help="bf16 autocast for training and evaluation: auto (where the "
-                        "hardware runs bf16 natively, as PocketDP3 chooses), true or false")
+    parser.add_argument(
+        "--amp",
+        default="auto",
+        help="bf16 autocast for training and evaluation: auto (where the "
+        "hardware runs bf16 natively, as PocketDP3 chooses), true or false",
+    )
     args = parser.parse_args()
     device = setup(args)
     machine = machine_info(device)
@@ -442,35 +560,70 @@ def main() -> None:
 
     body, data = f"Hardware: {describe_device(device)}; training and evaluation in {precision_name(amp)}.\n\n", {}
     if not args.skip_train:
-        t_rows, data["training"] = bench_training(device, (64, 128), rounds=2 if quick else 4,
-                                                  per_round=1 if quick else 3, warmup=1 if quick else 2, amp=amp,
-                                                  threads=args.threads)
-        body += (f"### Training ({precision_name(amp)}, PocketDP3-tiny, synthetic batches)\n\n"
-                 + md_table(["Implementation", "Batch", "Precision", "Step median (ms)", "Samples/s", "vs today",
-                             "Arithmetic (FLOPs counted / nominal peak)", "Steps timed"], t_rows) + "\n\n")
-    l_rows, s_rows, data["latency"] = bench_latency(device, n_calls=20 if quick else 200,
-                                                    n_warmup=3 if quick else 20, rounds=2 if quick else 5, amp=amp)
-    body += ("### Latency, batch 1, 2 DDIM steps (medians)\n\n"
-            + md_table(["Implementation", "Model only (ms)", "vs today", "End to end (ms)", "vs today", "Calls"],
-                       l_rows)
-            + "\n\nEnd-to-end stages (medians, ms):\n\n"
-            + md_table(["Implementation", "back-project + crop", "FPS", "normalise", "sampling", "unnormalise"],
-                       s_rows))
+        t_rows, data["training"] = bench_training(
+            device,
+            (64, 128),
+            rounds=2 if quick else 4,
+            per_round=1 if quick else 3,
+            warmup=1 if quick else 2,
+            amp=amp,
+            threads=args.threads,
+        )
+        body += (
+            f"### Training ({precision_name(amp)}, PocketDP3-tiny, synthetic batches)\n\n"
+            + md_table(
+                [
+                    "Implementation",
+                    "Batch",
+                    "Precision",
+                    "Step median (ms)",
+                    "Samples/s",
+                    "vs today",
+                    "Arithmetic (FLOPs counted / nominal peak)",
+                    "Steps timed",
+                ],
+                t_rows,
+            )
+            + "\n\n"
+        )
+    l_rows, s_rows, data["latency"] = bench_latency(
+        device, n_calls=20 if quick else 200, n_warmup=3 if quick else 20, rounds=2 if quick else 5, amp=amp
+    )
+    body += (
+        "### Latency, batch 1, 2 DDIM steps (medians)\n\n"
+        + md_table(["Implementation", "Model only (ms)", "vs today", "End to end (ms)", "vs today", "Calls"], l_rows)
+        + "\n\nEnd-to-end stages (medians, ms):\n\n"
+        + md_table(["Implementation", "back-project + crop", "FPS", "normalise", "sampling", "unnormalise"], s_rows)
+    )
     ep_rows, data["episode"] = bench_episode(device, n_chunks=10 if quick else 100, rounds=2 if quick else 5)
-    body += ("\n\n### Control steps through select_action, depth image to action, batch 1 (medians, ms)\n\n"
-             "Every 8th step samples a chunk; the step before it is the one whose observation the chunk also uses "
-             "(2 observation steps), which the new code encodes as it arrives.\n\n"
-             + md_table(["Implementation", "Chunk step", "vs today", "Step before a chunk", "Other steps",
-                         "Mean step", "Chunk steps timed"], ep_rows))
+    body += (
+        "\n\n### Control steps through select_action, depth image to action, batch 1 (medians, ms)\n\n"
+        "Every 8th step samples a chunk; the step before it is the one whose observation the chunk also uses "
+        "(2 observation steps), which the new code encodes as it arrives.\n\n"
+        + md_table(
+            [
+                "Implementation",
+                "Chunk step",
+                "vs today",
+                "Step before a chunk",
+                "Other steps",
+                "Mean step",
+                "Chunk steps timed",
+            ],
+            ep_rows,
+        )
+    )
     if not args.skip_eval:
         e_table, e_data = bench_eval(device, 4 if quick else args.eval_episodes, args.task, amp)
-        body += (f"\n\n### Evaluation: lerobot-eval's eval_policy, {4 if quick else args.eval_episodes} episodes of "
-                 f"{args.task} in one synchronous vector env, evaluation scenes from seed 1000, untrained tiny "
-                 f"policy (every episode runs 200 steps), {precision_name(amp)}\n\n"
-                 + md_table(e_table[0], e_table[1:]))
+        body += (
+            f"\n\n### Evaluation: lerobot-eval's eval_policy, {4 if quick else args.eval_episodes} episodes of "
+            f"{args.task} in one synchronous vector env, evaluation scenes from seed 1000, untrained tiny "
+            f"policy (every episode runs 200 steps), {precision_name(amp)}\n\n" + md_table(e_table[0], e_table[1:])
+        )
         data["eval"] = e_data
-    write_results(args, "speed", "Speed against the implementation before the speed-ups", body, data, machine,
-        per_cpu_class=True)
+    write_results(
+        args, "speed", "Speed against the implementation before the speed-ups", body, data, machine, per_cpu_class=True
+    )
 
 
 if __name__ == "__main__":

@@ -50,9 +50,14 @@ POLICY_ARGS: dict[str, list[str]] = {
     "tiny": ["--policy.type=pocketdp3", "--policy.variant=tiny"],
     "base": ["--policy.type=pocketdp3", "--policy.variant=base"],
     "diffusion": [
-        "--policy.type=diffusion", "--policy.pretrained_backbone_weights=null", "--policy.horizon=16",
-        "--policy.n_obs_steps=2", "--policy.n_action_steps=8", "--policy.drop_n_last_frames=7",
-        "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10",
+        "--policy.type=diffusion",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.horizon=16",
+        "--policy.n_obs_steps=2",
+        "--policy.n_action_steps=8",
+        "--policy.drop_n_last_frames=7",
+        "--policy.noise_scheduler_type=DDIM",
+        "--policy.num_inference_steps=10",
     ],
 }
 POLICY_ARGS["diffusion-small"] = [*POLICY_ARGS["diffusion"], "--policy.down_dims=[64,128,256]"]
@@ -73,8 +78,13 @@ _PARAMS = re.compile(r"num_learnable_params=(\d+)")
 
 
 def _env() -> dict:
-    return {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": os.environ.get(
-        "MUJOCO_GL", "egl"), "PYTHONWARNINGS": "ignore"}
+    return {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "WANDB_MODE": "disabled",
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        "PYTHONWARNINGS": "ignore",
+    }
 
 
 def _run(cmd: list[str], log: Path) -> None:
@@ -90,26 +100,67 @@ def collect(task: str, work: Path, images: bool = True) -> Path:
     """The 10-demo dataset of `task` (seeds 0.. as always, so with or without RGB the episodes are the same)."""
     data = work / ("data" if images else "data_no_image") / task
     if not (data / "meta" / "info.json").exists():
-        _run([str(BIN / "lerobot-pocketdp3-collect"), "--task", task, "--episodes", "10", "--root", str(data),
-              "--repo-id", f"local/mw-{task}", "--no-progress", *([] if images else ["--no-image"])],
-             work / "logs" / f"collect_{task}{'' if images else '_no_image'}.log")
+        _run(
+            [
+                str(BIN / "lerobot-pocketdp3-collect"),
+                "--task",
+                task,
+                "--episodes",
+                "10",
+                "--root",
+                str(data),
+                "--repo-id",
+                f"local/mw-{task}",
+                "--no-progress",
+                *([] if images else ["--no-image"]),
+            ],
+            work / "logs" / f"collect_{task}{'' if images else '_no_image'}.log",
+        )
     return data
 
 
-def train(policy: str, task: str, data: Path, steps: int, seed: int, batch: int, out: Path, log: Path,
-          eval_freq: int, eval_episodes: int, device: str = "cpu") -> None:
+def train(
+    policy: str,
+    task: str,
+    data: Path,
+    steps: int,
+    seed: int,
+    batch: int,
+    out: Path,
+    log: Path,
+    eval_freq: int,
+    eval_episodes: int,
+    device: str = "cpu",
+) -> None:
     # every policy in the precision the hardware runs natively (bf16 autocast or fp32), in the installed LeRobot's flags
-    cmd = [str(BIN / "lerobot-train"), *POLICY_ARGS[policy], *precision_flags(bf16_is_native(device), device),
-           f"--policy.device={device}", "--policy.push_to_hub=false",
-           f"--dataset.repo_id=local/mw-{task}", f"--dataset.root={data}", f"--steps={steps}",
-           f"--batch_size={batch}", f"--save_freq={steps}", "--log_freq=10", "--num_workers=1", f"--seed={seed}",
-           f"--output_dir={out}", *tracker_flags()]
+    cmd = [
+        str(BIN / "lerobot-train"),
+        *POLICY_ARGS[policy],
+        *precision_flags(bf16_is_native(device), device),
+        f"--policy.device={device}",
+        "--policy.push_to_hub=false",
+        f"--dataset.repo_id=local/mw-{task}",
+        f"--dataset.root={data}",
+        f"--steps={steps}",
+        f"--batch_size={batch}",
+        f"--save_freq={steps}",
+        "--log_freq=10",
+        "--num_workers=1",
+        f"--seed={seed}",
+        f"--output_dir={out}",
+        *tracker_flags(),
+    ]
     if eval_freq:
         pixels = str(policy.startswith("diffusion")).lower()
-        cmd += [f"--env.type={env_type_for(task)}", f"--env.task={task}", f"--env.use_pixels={pixels}",
-                f"--env_eval_freq={eval_freq}",
-                f"--eval.n_episodes={eval_episodes}", f"--eval.batch_size={eval_episodes}",
-                "--eval.use_async_envs=false"]
+        cmd += [
+            f"--env.type={env_type_for(task)}",
+            f"--env.task={task}",
+            f"--env.use_pixels={pixels}",
+            f"--env_eval_freq={eval_freq}",
+            f"--eval.n_episodes={eval_episodes}",
+            f"--eval.batch_size={eval_episodes}",
+            "--eval.use_async_envs=false",
+        ]
     _run(cmd, log)
 
 
@@ -125,13 +176,26 @@ def seconds_per_step(log: Path) -> float:
     return statistics.median(rows[1:] or rows)
 
 
-def evaluate(ckpt: Path, task: str, episodes: int, seed: int, out: Path, log: Path, pixels: bool,
-             device: str = "cpu") -> dict:
+def evaluate(
+    ckpt: Path, task: str, episodes: int, seed: int, out: Path, log: Path, pixels: bool, device: str = "cpu"
+) -> dict:
     """lerobot-eval; RGB is rendered only for policies that read images."""
-    _run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", f"--policy.device={device}",
-          f"--env.type={env_type_for(task)}", f"--env.task={task}", f"--env.use_pixels={str(pixels).lower()}",
-          f"--eval.n_episodes={episodes}",
-          f"--eval.batch_size={episodes}", "--eval.use_async_envs=false", f"--seed={seed}", f"--output_dir={out}"], log)
+    _run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            f"--policy.device={device}",
+            f"--env.type={env_type_for(task)}",
+            f"--env.task={task}",
+            f"--env.use_pixels={str(pixels).lower()}",
+            f"--eval.n_episodes={episodes}",
+            f"--eval.batch_size={episodes}",
+            "--eval.use_async_envs=false",
+            f"--seed={seed}",
+            f"--output_dir={out}",
+        ],
+        log,
+    )
     return json.loads((out / "eval_info.json").read_text())["overall"]
 
 
@@ -177,24 +241,42 @@ def main() -> None:
     p.add_argument("--tasks", default="button-press-topdown-v3,assembly-v3,coffee-button-v3")
     p.add_argument("--policies", default="tiny,base,diffusion-small")
     p.add_argument("--seeds", default="0")
-    p.add_argument("--budget", action="extend", nargs="+", default=None,
-                   help="steps:N and/or minutes:M (one or more, repeatable; default steps:1000 minutes:8)")
-    p.add_argument("--max-minutes", type=float, default=None,
-                   help="cap on the training minutes of a steps: budget; a policy too slow to reach N steps in it "
-                        "trains for what fits and its row says how far it got (default: no cap)")
+    p.add_argument(
+        "--budget",
+        action="extend",
+        nargs="+",
+        default=None,
+        help="steps:N and/or minutes:M (one or more, repeatable; default steps:1000 minutes:8)",
+    )
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="cap on the training minutes of a steps: budget; a policy too slow to reach N steps in it "
+        "trains for what fits and its row says how far it got (default: no cap)",
+    )
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 1000...)")
     p.add_argument("--eval-freq", type=int, default=0, help="also evaluate during training (for SR5)")
-    p.add_argument("--success-from-training", action="store_true",
-                   help="with --eval-freq dividing the steps: take the success of the final weights from "
-                        "lerobot-train's own last evaluation (fresh evaluation-stream scenes from --seed) instead "
-                        "of a separate lerobot-eval on seeds 1000.. (saves one evaluation per run)")
+    p.add_argument(
+        "--success-from-training",
+        action="store_true",
+        help="with --eval-freq dividing the steps: take the success of the final weights from "
+        "lerobot-train's own last evaluation (fresh evaluation-stream scenes from --seed) instead "
+        "of a separate lerobot-eval on seeds 1000.. (saves one evaluation per run)",
+    )
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_success")
-    p.add_argument("--report-only", action="store_true",
-                   help="train nothing: table the runs already in --work, the missing ones as 'not run'")
-    p.add_argument("--pointcloud-policies-on-image-data", action="store_true",
-                   help="train PocketDP3 on the dataset with RGB too (it then pays LeRobot's PNG decoding in the "
-                        "loader); by default it gets the same episodes collected without the image column")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="train nothing: table the runs already in --work, the missing ones as 'not run'",
+    )
+    p.add_argument(
+        "--pointcloud-policies-on-image-data",
+        action="store_true",
+        help="train PocketDP3 on the dataset with RGB too (it then pays LeRobot's PNG decoding in the "
+        "loader); by default it gets the same episodes collected without the image column",
+    )
     args = p.parse_args()
     budgets = args.budget or ["steps:1000", "minutes:8"]
     tasks, policies = args.tasks.split(","), args.policies.split(",")
@@ -216,16 +298,29 @@ def main() -> None:
                     continue
                 shutil.rmtree(calib, ignore_errors=True)  # what a stopped calibration left
                 data = collect(task, args.work, images=images)
-                train(policy, task, data, CALIBRATION_STEPS, 0, args.batch_size, calib / "run", calib / "train.log",
-                      0, 0, args.device)
+                train(
+                    policy,
+                    task,
+                    data,
+                    CALIBRATION_STEPS,
+                    0,
+                    args.batch_size,
+                    calib / "run",
+                    calib / "train.log",
+                    0,
+                    0,
+                    args.device,
+                )
             sps = seconds_per_step(calib / "train.log")
             params = int(_PARAMS.search((calib / "train.log").read_text()).group(1))
             for budget in budgets:
                 steps, asked = _steps_for(budget, sps, args.max_minutes)
                 from_training = args.success_from_training and args.eval_freq and steps % args.eval_freq == 0
                 if args.success_from_training and not from_training and not args.report_only:
-                    p.error(f"--success-from-training needs --eval-freq to divide the steps, got "
-                            f"{args.eval_freq=} and {steps} steps")
+                    p.error(
+                        f"--success-from-training needs --eval-freq to divide the steps, got "
+                        f"{args.eval_freq=} and {steps} steps"
+                    )
                 for seed in seeds:
                     # Runs are keyed by what was trained (steps, batch, seed, data): budgets that come to it share one.
                     # (a run that evaluated during training, for SR5, is another run than one that did not)
@@ -234,15 +329,38 @@ def main() -> None:
                     run = args.work / "runs" / task / policy / name
                     done = run / "record.json"
                     if not done.exists() and args.report_only:
-                        rows.append([task, LABELS[policy], "-", f"{params / 1e6:.2f}M", budget, seed, steps,
-                                     f"{sps:.2f}", "-", "not run"])
+                        rows.append(
+                            [
+                                task,
+                                LABELS[policy],
+                                "-",
+                                f"{params / 1e6:.2f}M",
+                                budget,
+                                seed,
+                                steps,
+                                f"{sps:.2f}",
+                                "-",
+                                "not run",
+                            ]
+                        )
                         continue
                     if not done.exists():
                         shutil.rmtree(run, ignore_errors=True)  # what a stopped run left (record.json comes last)
                         data = collect(task, args.work, images=images)
                         t0 = time.time()
-                        train(policy, task, data, steps, seed, args.batch_size, run / "train", run / "train.log",
-                              args.eval_freq, args.episodes, args.device)
+                        train(
+                            policy,
+                            task,
+                            data,
+                            steps,
+                            seed,
+                            args.batch_size,
+                            run / "train",
+                            run / "train.log",
+                            args.eval_freq,
+                            args.episodes,
+                            args.device,
+                        )
                         train_min = (time.time() - t0) / 60
                         ckpt = run / "train" / "checkpoints" / "last" / "pretrained_model"
                         t1 = time.time()
@@ -251,54 +369,110 @@ def main() -> None:
 
                             last = parse_train_log(run / "train.log")[-1]
                             if last.step != steps:
-                                raise RuntimeError(f"the last evaluation in {run / 'train.log'} is at step "
-                                                   f"{last.step}, not at the final step {steps}")
+                                raise RuntimeError(
+                                    f"the last evaluation in {run / 'train.log'} is at step "
+                                    f"{last.step}, not at the final step {steps}"
+                                )
                             overall = {"pc_success": last.success, "n_episodes": last.n_episodes}
                         else:
-                            overall = evaluate(ckpt, task, args.episodes, 1000, run / "eval", run / "eval.log",
-                                               pixels=policy.startswith("diffusion"), device=args.device)
-                        run_record = {"task": task, "policy": policy, "label": LABELS[policy],
-                                      "dataset": "with RGB" if images else "same episodes, no RGB column",
-                                      "seed": seed, "steps": steps, "seconds_per_step": sps, "params": params,
-                                      "batch_size": args.batch_size, "train_minutes": train_min,
-                                      "eval_minutes": (time.time() - t1) / 60, "success": overall["pc_success"],
-                                      "n_episodes": overall["n_episodes"],
-                                      "final_eval": ("lerobot-train's last evaluation, seeds "
-                                                     f"{seed}-{seed + args.episodes - 1}") if from_training
-                                      else f"lerobot-eval, seeds 1000-{999 + overall['n_episodes']}"}
+                            overall = evaluate(
+                                ckpt,
+                                task,
+                                args.episodes,
+                                1000,
+                                run / "eval",
+                                run / "eval.log",
+                                pixels=policy.startswith("diffusion"),
+                                device=args.device,
+                            )
+                        run_record = {
+                            "task": task,
+                            "policy": policy,
+                            "label": LABELS[policy],
+                            "dataset": "with RGB" if images else "same episodes, no RGB column",
+                            "seed": seed,
+                            "steps": steps,
+                            "seconds_per_step": sps,
+                            "params": params,
+                            "batch_size": args.batch_size,
+                            "train_minutes": train_min,
+                            "eval_minutes": (time.time() - t1) / 60,
+                            "success": overall["pc_success"],
+                            "n_episodes": overall["n_episodes"],
+                            "final_eval": (f"lerobot-train's last evaluation, seeds {seed}-{seed + args.episodes - 1}")
+                            if from_training
+                            else f"lerobot-eval, seeds 1000-{999 + overall['n_episodes']}",
+                        }
                         if args.eval_freq:
                             from lerobot_pocketdp3.metrics import parse_train_log, sr5_or_none
 
                             points = parse_train_log(run / "train.log")
                             run_record["sr5"] = sr5_or_none(points)
                         done.write_text(json.dumps(run_record, indent=1))
-                    record = {**json.loads(done.read_text()), "budget": budget, "steps_asked": asked,
-                              "budget_reached": asked is None or steps == asked}
+                    record = {
+                        **json.loads(done.read_text()),
+                        "budget": budget,
+                        "steps_asked": asked,
+                        "budget_reached": asked is None or steps == asked,
+                    }
                     records.append(record)
                     got = str(steps)
                     if not record["budget_reached"]:
                         got += f" of {asked} ({args.max_minutes:g}-min cap)"
-                    rows.append([task, LABELS[policy], record["dataset"], f"{params / 1e6:.2f}M", budget, seed, got,
-                                 f"{sps:.2f}", f"{record['train_minutes']:.1f}",
-                                 f"{record['success']:.0f}% of {record['n_episodes']}"]
-                                + ([f"{record['sr5']:.0f}%" if record.get("sr5") is not None else "-"]
-                                   if args.eval_freq else []))
+                    rows.append(
+                        [
+                            task,
+                            LABELS[policy],
+                            record["dataset"],
+                            f"{params / 1e6:.2f}M",
+                            budget,
+                            seed,
+                            got,
+                            f"{sps:.2f}",
+                            f"{record['train_minutes']:.1f}",
+                            f"{record['success']:.0f}% of {record['n_episodes']}",
+                        ]
+                        + (
+                            [f"{record['sr5']:.0f}%" if record.get("sr5") is not None else "-"]
+                            if args.eval_freq
+                            else []
+                        )
+                    )
                     print(rows[-1], flush=True)
-    headers = ["task", "policy", "data", "params", "budget", "seed", "steps", "s/step", "train min",
-               "success (lerobot-eval)"]
+    headers = [
+        "task",
+        "policy",
+        "data",
+        "params",
+        "budget",
+        "seed",
+        "steps",
+        "s/step",
+        "train min",
+        "success (lerobot-eval)",
+    ]
     headers += ["SR5"] if args.eval_freq else []
-    body = md_table(headers, rows) + (
-        "\n\nSuccess: lerobot-eval on the task's point-cloud env (metaworld_pointcloud or adroit_pointcloud), "
-        "seeds 1000.., the final (EMA for PocketDP3) weights. "
-        "s/step: data + update seconds per step (median of 10-step windows) in a short calibration run, which sets "
-        "the step count of a "
-        "`minutes:` budget (and of a capped `steps:` budget). Train minutes include lerobot-train's start-up and "
-        "checkpointing. A row that shares its step count with another budget's row is the same run."
-    ) + ("\n\nTabled from the runs already in the work folder (`benchmarks/success_cpu.sh` has the calls that "
-         "trained them); the same command without `--report-only` trains what is missing." if args.report_only else "")
+    body = (
+        md_table(headers, rows)
+        + (
+            "\n\nSuccess: lerobot-eval on the task's point-cloud env (metaworld_pointcloud or adroit_pointcloud), "
+            "seeds 1000.., the final (EMA for PocketDP3) weights. "
+            "s/step: data + update seconds per step (median of 10-step windows) in a short calibration run, which sets "
+            "the step count of a "
+            "`minutes:` budget (and of a capped `steps:` budget). Train minutes include lerobot-train's start-up and "
+            "checkpointing. A row that shares its step count with another budget's row is the same run."
+        )
+        + (
+            "\n\nTabled from the runs already in the work folder (`benchmarks/success_cpu.sh` has the calls that "
+            "trained them); the same command without `--report-only` trains what is missing."
+            if args.report_only
+            else ""
+        )
+    )
     body = summary_table(records, tasks, budgets) + "\n\n" + body
-    write_results(args, "success", "Success side by side (lerobot-train + lerobot-eval)", body,
-                  {"records": records}, machine)
+    write_results(
+        args, "success", "Success side by side (lerobot-train + lerobot-eval)", body, {"records": records}, machine
+    )
 
 
 if __name__ == "__main__":

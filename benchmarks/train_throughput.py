@@ -55,8 +55,9 @@ from benchmarks._common import (  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 
 
-def synthetic_batch(batch_size: int, device, horizon: int = 16, n_obs_steps: int = 2, seed: int = 0,
-                    image: bool = False) -> dict:
+def synthetic_batch(
+    batch_size: int, device, horizon: int = 16, n_obs_steps: int = 2, seed: int = 0, image: bool = False
+) -> dict:
     """Normalised LeRobot-style batch: pointcloud (B, To, 512, 3), state (B, To, 9), action (B, H, 4), and with
     `image` an RGB image (B, To, 3, 128, 128) for DiffusionPolicy."""
     g = torch.Generator().manual_seed(seed)
@@ -95,8 +96,9 @@ def build(impl: str, variant: str, device):
     ref = reference_from_policy(policy).train()
 
     def loss_fn(b):
-        return ref.compute_loss({"obs": {"point_cloud": b[OBS_POINTCLOUD], "agent_pos": b[OBS_STATE]},
-                                 "action": b[ACTION]})
+        return ref.compute_loss(
+            {"obs": {"point_cloud": b[OBS_POINTCLOUD], "agent_pos": b[OBS_STATE]}, "action": b[ACTION]}
+        )
 
     return ref, loss_fn, None
 
@@ -133,8 +135,12 @@ def worker(spec: dict) -> dict:
         step()
         sync(device)
         times.append(time.perf_counter() - t0)
-    out = {**spec, "step": summarize(times), "step_times_s": times,
-           "samples_per_s": spec["batch_size"] / statistics.median(times)}
+    out = {
+        **spec,
+        "step": summarize(times),
+        "step_times_s": times,
+        "samples_per_s": spec["batch_size"] / statistics.median(times),
+    }
     if device.type == "cuda":
         out["peak_mem_mb"] = (torch.cuda.max_memory_allocated() - mem0) / 2**20
     else:
@@ -165,11 +171,19 @@ def main() -> None:
     parser = base_parser(__doc__.splitlines()[0])
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[128, 64])
     parser.add_argument("--variants", nargs="+", default=None, help="default tiny base (quick: tiny)")
-    parser.add_argument("--steps", type=int, default=None,
-                        help="timed steps per pass at batch 128 (default 6, quick 2); smaller batches get "
-                             "proportionally more, up to 4x")
-    parser.add_argument("--passes", type=int, default=None,
-                        help="passes over all configurations, in alternating order (default 2, quick 1)")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="timed steps per pass at batch 128 (default 6, quick 2); smaller batches get "
+        "proportionally more, up to 4x",
+    )
+    parser.add_argument(
+        "--passes",
+        type=int,
+        default=None,
+        help="passes over all configurations, in alternating order (default 2, quick 1)",
+    )
     parser.add_argument("--compile", action="store_true", help="also run ours with module.compile()")
     parser.add_argument("--no-diffusion", action="store_true", help="leave LeRobot's DiffusionPolicy out")
     args = parser.parse_args()
@@ -186,37 +200,62 @@ def main() -> None:
         for bs in args.batch_sizes:
             for precision in ["fp32", "bf16"]:
                 for impl in impls:
-                    specs.append({"impl": impl.split("+")[0], "compile": impl.endswith("compile"),
-                                  "variant": variant, "batch_size": bs, "precision": precision,
-                                  "device": args.device, "threads": args.threads,
-                                  "steps": steps128 * min(4, max(1, 128 // bs)), "warmup": warmup})
+                    specs.append(
+                        {
+                            "impl": impl.split("+")[0],
+                            "compile": impl.endswith("compile"),
+                            "variant": variant,
+                            "batch_size": bs,
+                            "precision": precision,
+                            "device": args.device,
+                            "threads": args.threads,
+                            "steps": steps128 * min(4, max(1, 128 // bs)),
+                            "warmup": warmup,
+                        }
+                    )
     if not args.no_diffusion:  # one model whatever the variant; bf16 as lerobot-train runs it here (use_amp)
         for bs in args.batch_sizes:
-            specs.append({"impl": "diffusion", "compile": False, "variant": "-", "batch_size": bs,
-                          "precision": "bf16", "device": args.device, "threads": args.threads,
-                          "steps": max(2, steps128 // 2), "warmup": 1})
+            specs.append(
+                {
+                    "impl": "diffusion",
+                    "compile": False,
+                    "variant": "-",
+                    "batch_size": bs,
+                    "precision": "bf16",
+                    "device": args.device,
+                    "threads": args.threads,
+                    "steps": max(2, steps128 // 2),
+                    "warmup": 1,
+                }
+            )
 
     def key(sp):
         return (sp["impl"], sp["compile"], sp["variant"], sp["batch_size"], sp["precision"])
 
     runs: dict[tuple, list[dict]] = {key(sp): [] for sp in specs}
     for p in range(passes):
-        for spec in (specs if p % 2 == 0 else specs[::-1]):
+        for spec in specs if p % 2 == 0 else specs[::-1]:
             r = run_worker(spec)
             runs[key(spec)].append(r)
-            print(f"pass {p + 1}: {spec['impl']}{'+compile' if spec['compile'] else ''} {spec['variant']} "
-                  f"bs{spec['batch_size']} {spec['precision']}: {r['samples_per_s']:.1f} samples/s, "
-                  f"{r['peak_mem_mb']:.0f} MiB", flush=True)
+            print(
+                f"pass {p + 1}: {spec['impl']}{'+compile' if spec['compile'] else ''} {spec['variant']} "
+                f"bs{spec['batch_size']} {spec['precision']}: {r['samples_per_s']:.1f} samples/s, "
+                f"{r['peak_mem_mb']:.0f} MiB",
+                flush=True,
+            )
 
     results = []
     for sp in specs:
         rs = runs[key(sp)]
         times = [t for r in rs for t in r["step_times_s"]]
         med = statistics.median(times)
-        res = {**{k: sp[k] for k in ("impl", "compile", "variant", "batch_size", "precision")},
-               "step": summarize(times), "samples_per_s": sp["batch_size"] / med,
-               "samples_per_s_per_pass": [r["samples_per_s"] for r in rs],
-               "peak_mem_mb": max(r["peak_mem_mb"] for r in rs)}
+        res = {
+            **{k: sp[k] for k in ("impl", "compile", "variant", "batch_size", "precision")},
+            "step": summarize(times),
+            "samples_per_s": sp["batch_size"] / med,
+            "samples_per_s_per_pass": [r["samples_per_s"] for r in rs],
+            "peak_mem_mb": max(r["peak_mem_mb"] for r in rs),
+        }
         ema = [r["ema_update"]["median_ms"] for r in rs if "ema_update" in r]
         if ema:
             res["ema_update_median_ms"] = statistics.median(ema)
@@ -225,38 +264,80 @@ def main() -> None:
     def find(impl, variant, bs, precision, compiled=False):
         for r in results:
             if (r["impl"], r["variant"], r["batch_size"], r["precision"], r["compile"]) == (
-                    impl, variant, bs, precision, compiled):
+                impl,
+                variant,
+                bs,
+                precision,
+                compiled,
+            ):
                 return r
         return None
 
     def ratio(r, other):
         return f"{r['samples_per_s'] / other['samples_per_s']:.2f}x" if other else "-"
 
-    names = {"ours": "PocketDP3 (ours)", "reference": "Reference",
-             "diffusion": "LeRobot DiffusionPolicy (defaults, horizon 16)"}
+    names = {
+        "ours": "PocketDP3 (ours)",
+        "reference": "Reference",
+        "diffusion": "LeRobot DiffusionPolicy (defaults, horizon 16)",
+    }
     rows = []
     for r in results:
         ref = find("reference", r["variant"], r["batch_size"], r["precision"])
         fp32 = find(r["impl"], r["variant"], r["batch_size"], "fp32", r["compile"])
         dp = find("diffusion", "-", r["batch_size"], r["precision"])
-        rows.append([names[r["impl"]] + (" + compile" if r["compile"] else ""), r["variant"], r["batch_size"],
-                     r["precision"], fmt(r["step"]["median_ms"]), fmt(r["samples_per_s"], 1),
-                     " / ".join(f"{x:.0f}" for x in r["samples_per_s_per_pass"]), ratio(r, ref), ratio(r, fp32),
-                     ratio(r, dp), fmt(r["peak_mem_mb"], 0), fmt(r.get("ema_update_median_ms"))])
-    table = md_table(["Implementation", "Variant", "Batch", "Precision", "Step median (ms)", "Samples/s",
-                      "Samples/s per pass", "vs reference", "vs fp32", "vs DiffusionPolicy", "Peak memory (MiB)",
-                      "EMA update (ms)"], rows)
+        rows.append(
+            [
+                names[r["impl"]] + (" + compile" if r["compile"] else ""),
+                r["variant"],
+                r["batch_size"],
+                r["precision"],
+                fmt(r["step"]["median_ms"]),
+                fmt(r["samples_per_s"], 1),
+                " / ".join(f"{x:.0f}" for x in r["samples_per_s_per_pass"]),
+                ratio(r, ref),
+                ratio(r, fp32),
+                ratio(r, dp),
+                fmt(r["peak_mem_mb"], 0),
+                fmt(r.get("ema_update_median_ms")),
+            ]
+        )
+    table = md_table(
+        [
+            "Implementation",
+            "Variant",
+            "Batch",
+            "Precision",
+            "Step median (ms)",
+            "Samples/s",
+            "Samples/s per pass",
+            "vs reference",
+            "vs fp32",
+            "vs DiffusionPolicy",
+            "Peak memory (MiB)",
+            "EMA update (ms)",
+        ],
+        rows,
+    )
     mem_kind = "CUDA max_memory_allocated delta" if args.device == "cuda" else "peak RSS delta"
-    body = (f"{passes} pass(es) over all configurations in alternating order; per pass and configuration a "
-            f"fresh process, {warmup} warm-up step(s), then {steps128} timed steps at batch 128 (more at smaller "
-            "batches). Samples/s = batch / median step time over all passes. Memory: "
-            f"{mem_kind} (max over passes). Synthetic normalised batches of MetaWorld shapes (2 obs steps x "
-            "512 points, horizon 16). PocketDP3's EMA update is timed apart and is not part of the step. "
-            f"DiffusionPolicy: bf16 only, 1 warm-up step and {max(2, steps128 // 2)} timed steps per pass, "
-            "with a (2, 3, 128, 128) image per sample.\n\n"
-            + table)
-    write_results(args, "train_throughput", "Training throughput and peak memory", body, {"results": results},
-                  machine, per_cpu_class=True)
+    body = (
+        f"{passes} pass(es) over all configurations in alternating order; per pass and configuration a "
+        f"fresh process, {warmup} warm-up step(s), then {steps128} timed steps at batch 128 (more at smaller "
+        "batches). Samples/s = batch / median step time over all passes. Memory: "
+        f"{mem_kind} (max over passes). Synthetic normalised batches of MetaWorld shapes (2 obs steps x "
+        "512 points, horizon 16). PocketDP3's EMA update is timed apart and is not part of the step. "
+        f"DiffusionPolicy: bf16 only, 1 warm-up step and {max(2, steps128 // 2)} timed steps per pass, "
+        "with a (2, 3, 128, 128) image per sample.\n\n" + table
+    )
+    write_results(
+        args,
+        "train_throughput",
+        "Training throughput and peak memory",
+        body,
+        {"results": results},
+        machine,
+        per_cpu_class=True,
+    )
 
 
 if __name__ == "__main__":

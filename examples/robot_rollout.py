@@ -93,8 +93,19 @@ def replay_source(root: str, repo_id: str, episode: int, depth_key: str) -> tupl
     return obs_hw, act_hw, frames()
 
 
-def run(policy, pre, post, obs_hw: dict, act_hw: dict, source: Iterator, send=None, task: str = "",
-        robot_type: str = "", fps: float = 0.0, max_steps: int = 0) -> dict[str, Any]:
+def run(
+    policy,
+    pre,
+    post,
+    obs_hw: dict,
+    act_hw: dict,
+    source: Iterator,
+    send=None,
+    task: str = "",
+    robot_type: str = "",
+    fps: float = 0.0,
+    max_steps: int = 0,
+) -> dict[str, Any]:
     """The control loop (see the module docstring). ``source`` yields (robot observation, recorded action or None)."""
     from lerobot.policies.utils import make_robot_action, prepare_observation_for_inference
     from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
@@ -127,15 +138,25 @@ def run(policy, pre, post, obs_hw: dict, act_hw: dict, source: Iterator, send=No
             send(robot_action)
         t5 = time.perf_counter()
         depth_total = sum(depth_ms.values()) / 1e3
-        stages.update({"depth->points": depth_total, "preprocess": (t2 - t1) - depth_total + (t1 - t0),
-                       "policy": t3 - t2, "postprocess": t4 - t3, "send": t5 - t4})
+        stages.update(
+            {
+                "depth->points": depth_total,
+                "preprocess": (t2 - t1) - depth_total + (t1 - t0),
+                "policy": t3 - t2,
+                "postprocess": t4 - t3,
+                "send": t5 - t4,
+            }
+        )
         total = sum(stages.values())
         totals.append(total)
         detail = ", ".join(f"{k} {v:.1f}" for k, v in depth_ms.items())
-        print(f"step {step}: obs {1e3 * stages['obs']:.1f} | depth->points {1e3 * depth_total:.1f} ({detail}) | "
-              f"preprocess {1e3 * stages['preprocess']:.1f} | policy {1e3 * stages['policy']:.1f}"
-              f"{' (new chunk)' if new_chunk else ''} | postprocess {1e3 * stages['postprocess']:.1f} | "
-              f"send {1e3 * stages['send']:.1f} | total {1e3 * total:.1f} ms", flush=True)
+        print(
+            f"step {step}: obs {1e3 * stages['obs']:.1f} | depth->points {1e3 * depth_total:.1f} ({detail}) | "
+            f"preprocess {1e3 * stages['preprocess']:.1f} | policy {1e3 * stages['policy']:.1f}"
+            f"{' (new chunk)' if new_chunk else ''} | postprocess {1e3 * stages['postprocess']:.1f} | "
+            f"send {1e3 * stages['send']:.1f} | total {1e3 * total:.1f} ms",
+            flush=True,
+        )
         if recorded is not None:
             errors.append(float(np.abs(np.asarray([robot_action[k] for k in act_hw]) - recorded).mean()))
         step += 1
@@ -152,7 +173,7 @@ def run(policy, pre, post, obs_hw: dict, act_hw: dict, source: Iterator, send=No
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    robot_args = argv[argv.index("--") + 1:] if "--" in argv else []
+    robot_args = argv[argv.index("--") + 1 :] if "--" in argv else []
     own = argv[: argv.index("--")] if "--" in argv else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--policy", required=True, help="checkpoint directory (or Hub id) of a PocketDP3 policy")
@@ -164,15 +185,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dry-run-root", type=Path, help="replay this recorded dataset instead of a robot")
     p.add_argument("--dry-run-repo-id", help="its repo id")
     p.add_argument("--episode", type=int, default=0, help="episode to replay (default 0)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch threads of this control loop (default: torch's; on a busy or shared machine 1 can be "
-                        "steadier)")
-    p.add_argument("--fps-search-height", type=int, default=None,
-                   help="FPS search tree height of the depth step (4: faster, the same points except at float32 "
-                        "ties; default: the checkpoint's)")
-    p.add_argument("--backend", choices=["auto", "eager", "compile"], default="auto",
-                   help="inference backend: auto (default) compiles the policy where a C++ compiler (CPU) or CUDA "
-                        "is found, else eager; the first call then includes the compilation")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads of this control loop (default: torch's; on a busy or shared machine 1 can be steadier)",
+    )
+    p.add_argument(
+        "--fps-search-height",
+        type=int,
+        default=None,
+        help="FPS search tree height of the depth step (4: faster, the same points except at float32 "
+        "ties; default: the checkpoint's)",
+    )
+    p.add_argument(
+        "--backend",
+        choices=["auto", "eager", "compile"],
+        default="auto",
+        help="inference backend: auto (default) compiles the policy where a C++ compiler (CPU) or CUDA "
+        "is found, else eager; the first call then includes the compilation",
+    )
     args = p.parse_args(own)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.threads is not None:
@@ -189,8 +221,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dry run of episode {args.episode}: {result}")
         return 0
     if not robot_args:
-        print("robot_rollout: give the robot after `--` (--robot.type=... as in lerobot-record) or --dry-run-root",
-              file=sys.stderr)
+        print(
+            "robot_rollout: give the robot after `--` (--robot.type=... as in lerobot-record) or --dry-run-root",
+            file=sys.stderr,
+        )
         return 2
     import draccus
     from lerobot.robots import RobotConfig, make_robot_from_config
@@ -209,8 +243,19 @@ def main(argv: list[str] | None = None) -> int:
             yield robot.get_observation(), None
 
     try:
-        result = run(policy, pre, post, obs_hw, act_hw, observations(), send=robot.send_action, task=args.task,
-                     robot_type=robot.name, fps=args.fps, max_steps=args.max_steps)
+        result = run(
+            policy,
+            pre,
+            post,
+            obs_hw,
+            act_hw,
+            observations(),
+            send=robot.send_action,
+            task=args.task,
+            robot_type=robot.name,
+            fps=args.fps,
+            max_steps=args.max_steps,
+        )
     finally:
         robot.disconnect()
     print(f"rollout: {result}")

@@ -50,8 +50,12 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--task", required=True)
     p.add_argument("--seconds", default="", help="stage=seconds,... measured by the caller")
-    p.add_argument("--eval-seed", type=int, default=int(os.environ.get("SEED", 1000)),
-                   help="the --seed of the final lerobot-eval (examples/evaluate.sh: $SEED, default 1000)")
+    p.add_argument(
+        "--eval-seed",
+        type=int,
+        default=int(os.environ.get("SEED", 1000)),
+        help="the --seed of the final lerobot-eval (examples/evaluate.sh: $SEED, default 1000)",
+    )
     args = p.parse_args()
     out = args.out
     ckpt = out / "train" / "checkpoints" / "last" / "pretrained_model"
@@ -62,8 +66,9 @@ def main() -> None:
     log = Path(f"{out / 'train'}.log")
     points = parse_train_log(log)
     train_scenes = training_eval_scenes(log, points[0].n_episodes) if points else None
-    final_scenes = EvalScenes(train_scenes.env_type if train_scenes else env_type_for(args.task), args.eval_seed,
-                              final.n_episodes)
+    final_scenes = EvalScenes(
+        train_scenes.env_type if train_scenes else env_type_for(args.task), args.eval_seed, final.n_episodes
+    )
     collection = json.loads((data / "meta" / "pocketdp3_collection.json").read_text())
     demo_seeds = collection["episode_seeds"]
     streamed = "scene_stream" in collection
@@ -71,8 +76,10 @@ def main() -> None:
     if streamed:
         demo_scenes = f"{len(demo_seeds)} {collection['scene_stream']}-stream scenes, seeds {first}-{last}"
     else:
-        demo_scenes = (f"{len(demo_seeds)} scenes collected before the scene streams (simulator seeds {first}-{last},"
-                       " which evaluation scenes can meet: collect again, OVERWRITE=1)")
+        demo_scenes = (
+            f"{len(demo_seeds)} scenes collected before the scene streams (simulator seeds {first}-{last},"
+            " which evaluation scenes can meet: collect again, OVERWRITE=1)"
+        )
     policy = PocketDP3Policy.from_pretrained(ckpt)
     trained_in = training_precision(json.loads((ckpt / "train_config.json").read_text()))
     torch.set_num_threads(max(torch.get_num_threads(), 1))
@@ -80,7 +87,8 @@ def main() -> None:
     latency = chunk_latency_ms(policy, ckpt, dataset)
     name = f"PocketDP3-{policy.config.variant}"
     curve_title = f"{name} on {args.task}, " + (
-        f"seeds {train_scenes.seeds[0]}-{train_scenes.seeds[1]}" if train_scenes and train_scenes.seeds else "unseeded")
+        f"seeds {train_scenes.seeds[0]}-{train_scenes.seeds[1]}" if train_scenes and train_scenes.seeds else "unseeded"
+    )
     if train_scenes and uses_scene_streams(train_scenes.env_type):
         curve_title += " (evaluation scenes)"
     curve = plot_success(points, out / "success_curve.png", curve_title) if points else None
@@ -113,24 +121,32 @@ def main() -> None:
     print(f"{name} on {suite} {args.task}  ({len(demo_seeds)} demos, CPU)")
     kept_apart = streamed and uses_scene_streams(final_scenes.env_type)
     print(f"  demos: {demo_scenes}" + ("; no evaluation below can start from one of them" if kept_apart else ""))
-    print(f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes "
-          f"({describe_scenes(final_scenes)})")
+    print(
+        f"  success rate (lerobot-eval): {final.success:.0f}% of {final.n_episodes} episodes "
+        f"({describe_scenes(final_scenes)})"
+    )
     if points:
         curve_txt = ", ".join(f"{pt.step}: {pt.success:.0f}%" for pt in points)
         best = min(5, len(points))
-        print(f"  during training ({describe_scenes(train_scenes)}, each time): {curve_txt}; "
-              f"mean of the {best} best of {len(points)} evaluations: {sr5(points, min_evaluations=1):.0f}%")
+        print(
+            f"  during training ({describe_scenes(train_scenes)}, each time): {curve_txt}; "
+            f"mean of the {best} best of {len(points)} evaluations: {sr5(points, min_evaluations=1):.0f}%"
+        )
     print(f"  trained in {trained_in} on {describe_device('cpu')}")
     print(f"  parameters: {count_parameters(policy):,} ({count_parameters(policy) / 1e6:.2f}M)")
-    print(f"  latency: {latency:.1f} ms per action chunk of {policy.config.n_action_steps} actions "
-          f"(batch 1, {policy.config.num_inference_steps} DDIM steps, {torch.get_num_threads()} threads)")
+    print(
+        f"  latency: {latency:.1f} ms per action chunk of {policy.config.n_action_steps} actions "
+        f"(batch 1, {policy.config.num_inference_steps} DDIM steps, {torch.get_num_threads()} threads)"
+    )
     if seconds:
         print("  wall time: " + ", ".join(f"{k} {int(v) / 60:.1f} min" for k, v in seconds.items()))
     print(f"  checkpoint: {ckpt}")
     print(f"  pictures: {cloud}" + (f", {curve}" if curve else ""))
     print("  evaluate again:")
-    print(f"    lerobot-eval --policy.path={ckpt} --env.type={env_type_for(args.task)} --env.task={args.task} "
-          "--eval.n_episodes=20 --eval.batch_size=20 --output_dir=outputs/eval_again")
+    print(
+        f"    lerobot-eval --policy.path={ckpt} --env.type={env_type_for(args.task)} --env.task={args.task} "
+        "--eval.n_episodes=20 --eval.batch_size=20 --output_dir=outputs/eval_again"
+    )
     print("  push to the Hub (needs `hf auth login`):")
     print(f"    hf upload <user>/pocketdp3-{args.task} {ckpt}")
     print("=" * 72)

@@ -23,9 +23,9 @@ def make_config(n_points: int = 64, state_dim: int | None = 9, action_dim: int =
     if state_dim is not None:
         inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (state_dim,))
     kwargs.setdefault("device", "cpu")
-    return PocketDP3Config(input_features=inputs,
-                           output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
-                           **kwargs)
+    return PocketDP3Config(
+        input_features=inputs, output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))}, **kwargs
+    )
 
 
 def make_batch(cfg: PocketDP3Config, batch_size: int = 4, seed: int = 0, with_action: bool = True) -> dict:

@@ -23,12 +23,17 @@ CAM_POS = (0.0, 0.0, 1.0)
 
 def calibration(depth_scale: float = 1e-3, width: int = W, height: int = H) -> CameraCalibration:
     intr = CameraIntrinsics.from_fovy(58.0, width=width, height=height)
-    return CameraCalibration(intrinsics=intr, depth_scale=depth_scale, serial="test-0001",
-                             model="synthetic").with_pose(CAM_POS, ROT_OPENCV, "opencv")
+    return CameraCalibration(intrinsics=intr, depth_scale=depth_scale, serial="test-0001", model="synthetic").with_pose(
+        CAM_POS, ROT_OPENCV, "opencv"
+    )
 
 
-def depth_metres(calib: CameraCalibration | None = None, hole_fraction: float = 0.1, seed: int = 0,
-                 offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+def depth_metres(
+    calib: CameraCalibration | None = None,
+    hole_fraction: float = 0.1,
+    seed: int = 0,
+    offset: tuple[float, float] = (0.0, 0.0),
+) -> np.ndarray:
     """(H, W) float32 metres: the table at 1 m, the block top at 0.9 m, some invalid (0) pixels; ``offset`` moves
     the camera by (dx, dy) in the base frame (still looking straight down from 1 m)."""
     calib = calib or calibration()

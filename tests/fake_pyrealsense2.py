@@ -24,8 +24,9 @@ class _Enum:
 
 stream = _Enum("color", "depth")
 format = _Enum("rgb8", "z16")  # noqa: A001  (the SDK's name)
-camera_info = _Enum("serial_number", "name", "firmware_version", "usb_type_descriptor", "physical_port",
-                    "product_id", "product_line")
+camera_info = _Enum(
+    "serial_number", "name", "firmware_version", "usb_type_descriptor", "physical_port", "product_id", "product_line"
+)
 
 
 class intrinsics:  # noqa: N801  (the SDK's name)

@@ -22,24 +22,39 @@ def synthetic_features(n_points: int = N_POINTS) -> dict:
     }
 
 
-def write_synthetic_dataset(root: Path, repo_id: str = "local/synthetic", n_episodes: int = 3,
-                            episode_len: int = 24, n_points: int = N_POINTS, seed: int = 0) -> LeRobotDataset:
+def write_synthetic_dataset(
+    root: Path,
+    repo_id: str = "local/synthetic",
+    n_episodes: int = 3,
+    episode_len: int = 24,
+    n_points: int = N_POINTS,
+    seed: int = 0,
+) -> LeRobotDataset:
     rng = np.random.default_rng(seed)
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=10, features=synthetic_features(n_points), root=root,
-                               use_videos=False)
+    ds = LeRobotDataset.create(
+        repo_id=repo_id, fps=10, features=synthetic_features(n_points), root=root, use_videos=False
+    )
     for _ in range(n_episodes):
         target = rng.uniform([-0.3, 0.4, 0.0], [0.3, 0.8, 0.2]).astype(np.float32)
         ee = np.array([0.0, 0.6, 0.3], dtype=np.float32)
         for _ in range(episode_len):
             move = np.clip(target - ee, -0.05, 0.05)
-            cloud = np.concatenate([
-                target + 0.02 * rng.standard_normal((n_points // 2, 3)),
-                ee + 0.02 * rng.standard_normal((n_points - n_points // 2, 3)),
-            ]).astype(np.float32)
+            cloud = np.concatenate(
+                [
+                    target + 0.02 * rng.standard_normal((n_points // 2, 3)),
+                    ee + 0.02 * rng.standard_normal((n_points - n_points // 2, 3)),
+                ]
+            ).astype(np.float32)
             state = np.concatenate([ee, ee + [0.01, 0, 0], ee - [0.01, 0, 0]]).astype(np.float32)
             action = np.concatenate([move / 0.05, [1.0]]).astype(np.float32)
-            ds.add_frame({"observation.pointcloud": cloud, "observation.state": state, "action": action,
-                          "task": "reach the point"})
+            ds.add_frame(
+                {
+                    "observation.pointcloud": cloud,
+                    "observation.state": state,
+                    "action": action,
+                    "task": "reach the point",
+                }
+            )
             ee = ee + move
         ds.save_episode()
     ds.finalize()

@@ -72,8 +72,15 @@ def test_collection_writes_a_loadable_adroit_dataset(door_data):
 def test_an_expert_that_cannot_succeed_is_rejected(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     # 5 env steps: the door cannot open, so every seed fails DP3's keep rule.
-    config = CollectConfig(task="adroit-door", episodes=1, max_steps=5, max_retries=1, root=tmp_path / "d",
-                           repo_id="local/x", progress=False)
+    config = CollectConfig(
+        task="adroit-door",
+        episodes=1,
+        max_steps=5,
+        max_retries=1,
+        root=tmp_path / "d",
+        repo_id="local/x",
+        progress=False,
+    )
     with pytest.raises(CollectionError, match=r"expert for adroit-door failed 2 episodes \(seeds \[0, 1\]"):
         collect(config)
     assert not (tmp_path / "d").exists()
@@ -94,22 +101,49 @@ def _run(cmd: list[str]) -> None:
 def test_lerobot_train_and_eval_on_adroit_pointcloud(door_data, tmp_path):
     run = tmp_path / "run"
     # lerobot-train evaluates on the env during training (2 steps, one 4-step evaluation of 2 episodes) ...
-    _run([
-        str(BIN / "lerobot-train"), "--policy.type=pocketdp3", "--policy.push_to_hub=false", "--policy.device=cpu",
-        "--dataset.repo_id=local/ad", f"--dataset.root={door_data}", "--steps=2", "--batch_size=4",
-        "--save_freq=2", "--log_freq=1", "--num_workers=0", *tracker_flags(), f"--output_dir={run}",
-        "--env.type=adroit_pointcloud", "--env.task=adroit-door", "--env.episode_length=4", "--env_eval_freq=2",
-        "--eval.n_episodes=2", "--eval.batch_size=2", "--eval.use_async_envs=false",
-    ])
+    _run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=pocketdp3",
+            "--policy.push_to_hub=false",
+            "--policy.device=cpu",
+            "--dataset.repo_id=local/ad",
+            f"--dataset.root={door_data}",
+            "--steps=2",
+            "--batch_size=4",
+            "--save_freq=2",
+            "--log_freq=1",
+            "--num_workers=0",
+            *tracker_flags(),
+            f"--output_dir={run}",
+            "--env.type=adroit_pointcloud",
+            "--env.task=adroit-door",
+            "--env.episode_length=4",
+            "--env_eval_freq=2",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            "--eval.use_async_envs=false",
+        ]
+    )
     ckpt = run / "checkpoints" / "last" / "pretrained_model"
     assert json.loads((ckpt / "config.json").read_text())["output_features"]["action"]["shape"] == [28]
     # ... and lerobot-eval scores the checkpoint on evaluation scenes.
     out = tmp_path / "eval"
-    _run([
-        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=adroit_pointcloud",
-        "--env.task=door", "--env.episode_length=6", "--eval.n_episodes=2", "--eval.batch_size=2",
-        "--eval.use_async_envs=false", "--seed=1000", f"--output_dir={out}",
-    ])
+    _run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            "--policy.device=cpu",
+            "--env.type=adroit_pointcloud",
+            "--env.task=door",
+            "--env.episode_length=6",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            "--eval.use_async_envs=false",
+            "--seed=1000",
+            f"--output_dir={out}",
+        ]
+    )
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["pc_success"] <= 100.0
     assert [task["task_group"] for task in info["per_task"]] == ["door"]

@@ -62,18 +62,22 @@ def test_select_action_runs_compiled_and_checks_noise_shape(policies):
     eager, compiled = policies
     cfg = eager.config
     g = torch.Generator().manual_seed(4)
-    episode = [{k: torch.rand(2, *ft.shape, generator=g) * 2 - 1 for k, ft in cfg.input_features.items()}
-               for _ in range(2 * cfg.n_action_steps + 1)]
+    episode = [
+        {k: torch.rand(2, *ft.shape, generator=g) * 2 - 1 for k, ft in cfg.input_features.items()}
+        for _ in range(2 * cfg.n_action_steps + 1)
+    ]
     eager.reset()
     compiled.reset()
     for t, step in enumerate(episode):
         noise = torch.randn(2, cfg.horizon, 4, generator=torch.Generator().manual_seed(t))
-        torch.testing.assert_close(compiled.select_action(step, noise=noise), eager.select_action(step, noise=noise),
-                                   atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(
+            compiled.select_action(step, noise=noise), eager.select_action(step, noise=noise), atol=1e-5, rtol=1e-5
+        )
     compiled.reset()
     with pytest.raises(ValueError, match="`noise` must have shape"):
-        compiled.predict_action_chunk(make_batch(eager.config, batch_size=2, with_action=False),
-                                      noise=torch.zeros(1, 3, 4))
+        compiled.predict_action_chunk(
+            make_batch(eager.config, batch_size=2, with_action=False), noise=torch.zeros(1, 3, 4)
+        )
 
 
 @pytest.mark.slow
@@ -94,8 +98,12 @@ def test_changed_weights_are_seen_by_the_compiled_program(policies):
     with torch.no_grad():  # an in-place update, as an optimizer step does
         next(compiled.inference_model.parameters()).add_(0.5)
         next(other.inference_model.parameters()).add_(0.5)
-    torch.testing.assert_close(compiled.predict_action_chunk(batch, noise=noise),
-                               other.predict_action_chunk(batch, noise=noise), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        compiled.predict_action_chunk(batch, noise=noise),
+        other.predict_action_chunk(batch, noise=noise),
+        atol=1e-5,
+        rtol=1e-5,
+    )
     compiled.load_state_dict(eager.state_dict())
 
 

@@ -59,8 +59,10 @@ def test_bad_values_fail_naming_what_they_got(kwargs, message):
 
 
 def test_missing_pointcloud_feature_is_named():
-    cfg = PocketDP3Config(input_features={"observation.state": PolicyFeature(FeatureType.STATE, (9,))},
-                          output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    cfg = PocketDP3Config(
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (9,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+    )
     with pytest.raises(ValueError, match="observation.pointcloud.*got input features \\['observation.state'\\]"):
         cfg.validate_features()
 

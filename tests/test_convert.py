@@ -29,9 +29,26 @@ def depth_dataset(tmp_path_factory):
 
 
 def run_convert(src, out, *extra):
-    return convert_main(["--root", str(src), "--repo-id", "local/rs", "--out", str(out), "--out-repo-id",
-                         "local/rs-points", "--depth-key", KEY, "--box", *map(str, BOX), "--n-points", "128",
-                         "--no-progress", *extra])
+    return convert_main(
+        [
+            "--root",
+            str(src),
+            "--repo-id",
+            "local/rs",
+            "--out",
+            str(out),
+            "--out-repo-id",
+            "local/rs-points",
+            "--depth-key",
+            KEY,
+            "--box",
+            *map(str, BOX),
+            "--n-points",
+            "128",
+            "--no-progress",
+            *extra,
+        ]
+    )
 
 
 def test_converted_points_equal_the_on_the_fly_step(depth_dataset, tmp_path):
@@ -53,7 +70,11 @@ def test_converted_points_equal_the_on_the_fly_step(depth_dataset, tmp_path):
     cfg = PocketDP3Config(
         input_features={KEY: PolicyFeature(FeatureType.VISUAL, (1, H, W))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
-        device="cpu", depth_key=KEY, depth_box=BOX, depth_n_points=128)
+        device="cpu",
+        depth_key=KEY,
+        depth_box=BOX,
+        depth_n_points=128,
+    )
     cfg.set_dataset_feature_metadata(src.meta.features)
     step = DepthToPointCloudStep.from_config(cfg)
     for i in range(len(src)):
@@ -63,9 +84,12 @@ def test_converted_points_equal_the_on_the_fly_step(depth_dataset, tmp_path):
         torch.testing.assert_close(a["observation.state"], b["observation.state"])
         torch.testing.assert_close(a["action"], b["action"])
     # A policy trained on the copy gets the step's settings from the copy, and the depth key as input.
-    cfg2 = PocketDP3Config(input_features={OBS_POINTCLOUD: PolicyFeature(FeatureType.STATE, (128, 3))},
-                           output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
-                           device="cpu", depth_key=KEY)
+    cfg2 = PocketDP3Config(
+        input_features={OBS_POINTCLOUD: PolicyFeature(FeatureType.STATE, (128, 3))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
+        device="cpu",
+        depth_key=KEY,
+    )
     cfg2.set_dataset_feature_metadata(dst.meta.features)
     cfg2.validate_features()
     assert cfg2.depth_box == BOX and cfg2.depth_n_points == 128

@@ -59,8 +59,9 @@ def test_loss_falls_when_overfitting_a_tiny_batch(denoiser):
 
 
 def test_unet_uses_every_skip_but_the_first_and_restores_the_horizon():
-    unet = ConditionalUNet1D(action_dim=4, cond_dim=10, down_dims=(8, 16, 32), kernel_size=5, n_groups=8,
-                             timestep_embed_dim=16)
+    unet = ConditionalUNet1D(
+        action_dim=4, cond_dim=10, down_dims=(8, 16, 32), kernel_size=5, n_groups=8, timestep_embed_dim=16
+    )
     out = unet(torch.randn(2, 16, 4), torch.tensor([3, 70]), torch.randn(2, 10))
     assert out.shape == (2, 16, 4)
     # The condition reaches the output (FiLM in every block).
@@ -77,8 +78,9 @@ def test_save_and_load_give_identical_actions(tmp_path, denoiser):
     assert loaded.config.denoiser == denoiser
     batch = make_batch(policy.config, with_action=False)
     noise = torch.randn(4, 16, 4, generator=torch.Generator().manual_seed(1))
-    torch.testing.assert_close(loaded.predict_action_chunk(batch, noise=noise),
-                               policy.predict_action_chunk(batch, noise=noise), rtol=0, atol=0)
+    torch.testing.assert_close(
+        loaded.predict_action_chunk(batch, noise=noise), policy.predict_action_chunk(batch, noise=noise), rtol=0, atol=0
+    )
 
 
 @pytest.mark.parametrize(

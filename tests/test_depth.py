@@ -52,8 +52,12 @@ def test_every_unit_gives_the_same_cloud(name, depth_scale, make, float_unit):
     conv = converter(calibration=calib, float_unit=float_unit)
     depth = make(calib)
     # The same metres for every kept pixel (raw depth is rounded to the camera's unit: half a unit of error) ...
-    np.testing.assert_allclose(conv.metres(depth.reshape(H, W)), ref_conv.metres(depth_metres() * 1000.0),
-                               atol=max(depth_scale / 2, 1e-6), err_msg=name)
+    np.testing.assert_allclose(
+        conv.metres(depth.reshape(H, W)),
+        ref_conv.metres(depth_metres() * 1000.0),
+        atol=max(depth_scale / 2, 1e-6),
+        err_msg=name,
+    )
     # ... hence the same surface: FPS may break ties on the pixel grid differently after a 1-ulp change,
     # so compare the clouds by their distance to each other (the grid step is about 8 mm here).
     pts = conv(depth)
@@ -73,8 +77,11 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
         ("(H, W, 1)", lambda d: d[..., None], ()),
         ("(1, H, W)", lambda d: d[None], ()),
         ("(B, H, W, 1)", lambda d: np.stack([d, d[::-1]])[..., None], (2,)),
-        ("(B, T, 1, H, W) torch", lambda d: torch.from_numpy(np.stack([d, d[::-1]] * 3).reshape(3, 2, 1, H, W)),
-         (3, 2)),
+        (
+            "(B, T, 1, H, W) torch",
+            lambda d: torch.from_numpy(np.stack([d, d[::-1]] * 3).reshape(3, 2, 1, H, W)),
+            (3, 2),
+        ),
         ("(B, 1, H, W) torch uint16", lambda d: torch.from_numpy(np.round(d).astype(np.uint16)[None, None]), (1,)),
     ],
 )
@@ -117,14 +124,22 @@ def test_stride_intrinsics_keep_the_geometry():
 @pytest.mark.parametrize(
     ("case", "make_depth", "kwargs", "match"),
     [
-        ("resolution", lambda: np.ones((720, 1280), np.float32) * 900, {},
-         r"intrinsics are for \(H, W\) = \(480, 640\)"),
+        (
+            "resolution",
+            lambda: np.ones((720, 1280), np.float32) * 900,
+            {},
+            r"intrinsics are for \(H, W\) = \(480, 640\)",
+        ),
         ("all zero", lambda: np.zeros((H, W), np.float32), {}, "no valid pixel"),
         ("all invalid", lambda: np.full((H, W), np.nan, np.float32), {}, "no valid pixel"),
         ("millimetres read as metres", lambda: depth_metres() * 1000.0, {"float_unit": "m"}, "median depth 1000 m"),
         ("metres read as millimetres", lambda: depth_metres(), {}, "median depth 0.001 m"),
-        ("box keeps too few", lambda: depth_metres() * 1000.0, {"box": box_from_values((2, 2, 2, 3, 3, 3))},
-         "only 0 points inside the crop box"),
+        (
+            "box keeps too few",
+            lambda: depth_metres() * 1000.0,
+            {"box": box_from_values((2, 2, 2, 3, 3, 3))},
+            "only 0 points inside the crop box",
+        ),
     ],
 )
 def test_errors_say_what_to_do(case, make_depth, kwargs, match):
@@ -152,12 +167,17 @@ def test_camera_file_errors(tmp_path):
 
 
 def depth_policy_config(**kwargs) -> PocketDP3Config:
-    inputs = {KEY: PolicyFeature(FeatureType.VISUAL, (1, H, W)),
-              "observation.state": PolicyFeature(FeatureType.STATE, (6,))}
+    inputs = {
+        KEY: PolicyFeature(FeatureType.VISUAL, (1, H, W)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (6,)),
+    }
     kwargs.setdefault("depth_camera", calibration().to_dict())
     return PocketDP3Config(
-        input_features=inputs, output_features={"action": PolicyFeature(FeatureType.ACTION, (6,))},
-        device="cpu", depth_key=KEY, **{"depth_box": BOX, "depth_n_points": 128, **kwargs},
+        input_features=inputs,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (6,))},
+        device="cpu",
+        depth_key=KEY,
+        **{"depth_box": BOX, "depth_n_points": 128, **kwargs},
     )
 
 
@@ -176,8 +196,13 @@ def test_config_errors_and_feature():
 
 def test_config_takes_the_calibration_from_dataset_features(tmp_path):
     calib = calibration()
-    features = {KEY: {"dtype": "video", "shape": [H, W, 1], "info": {"is_depth_map": True,
-                                                                     "camera_calibration": calib.to_dict()}}}
+    features = {
+        KEY: {
+            "dtype": "video",
+            "shape": [H, W, 1],
+            "info": {"is_depth_map": True, "camera_calibration": calib.to_dict()},
+        }
+    }
     cfg = depth_policy_config(depth_camera=None)
     cfg.set_dataset_feature_metadata(features)
     assert CameraCalibration.from_dict(cfg.depth_camera) == calib
@@ -189,8 +214,10 @@ def test_config_takes_the_calibration_from_dataset_features(tmp_path):
 def test_step_in_the_preprocessor_is_saved_and_reloaded(tmp_path):
     cfg = depth_policy_config()
     cfg.validate_features()
-    stats = {"observation.state": {"min": torch.zeros(6), "max": torch.ones(6)},
-             "action": {"min": torch.zeros(6), "max": torch.ones(6)}}
+    stats = {
+        "observation.state": {"min": torch.zeros(6), "max": torch.ones(6)},
+        "action": {"min": torch.zeros(6), "max": torch.ones(6)},
+    }
     pre, _ = make_pocketdp3_pre_post_processors(cfg, stats)
     obs = {KEY: torch.from_numpy(depth_raw()).permute(2, 0, 1)[None], "observation.state": torch.rand(1, 6)}
     out = pre(dict(obs))
@@ -198,8 +225,9 @@ def test_step_in_the_preprocessor_is_saved_and_reloaded(tmp_path):
     # Normalised by the crop box: x, y of the block top inside [-1/3, 1/3], z at (0.1 - 0.05) / 0.45 * 2 - 1.
     pc = out[OBS_POINTCLOUD]
     assert pc[..., :2].abs().max() <= 1 / 3 + 0.01
-    torch.testing.assert_close(pc[..., 2], torch.full_like(pc[..., 2], (BLOCK_TOP - 0.05) / 0.45 * 2 - 1),
-                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        pc[..., 2], torch.full_like(pc[..., 2], (BLOCK_TOP - 0.05) / 0.45 * 2 - 1), atol=1e-4, rtol=0
+    )
     pre.save_pretrained(tmp_path)
     saved = json.loads((tmp_path / "policy_preprocessor.json").read_text())
     assert any(s.get("registry_name") == "pocketdp3_depth_to_pointcloud" for s in saved["steps"])

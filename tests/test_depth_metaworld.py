@@ -47,14 +47,12 @@ def test_env_raw_depth_through_the_step_matches_the_env_points():
         ref, _ = native.reset(seed=3)
         assert set(obs) == {"depth", "agent_pos"} and obs["depth"].shape == (h, w, 1)
         assert obs["depth"].dtype == np.float32 and 300 < np.median(obs["depth"]) < 3000  # millimetres
-        step = DepthToPointCloud(calibration=metaworld_depth_camera(depth_env), box=get_task(TASK).box,
-                                 pixel_stride=1)
+        step = DepthToPointCloud(calibration=metaworld_depth_camera(depth_env), box=get_task(TASK).box, pixel_stride=1)
         pts = step(obs["depth"])
         assert pts.shape == (512, 3)
         # The same scene through the depth step and through the env's own pipeline (128 x 128, square): every
         # point the env samples lies on the surface the step back-projects (its view holds the square one).
-        dense = crop_to_box(depth_to_world_points(obs["depth"][..., 0] / 1000.0, step.intrinsics, step.pose),
-                            step.box)
+        dense = crop_to_box(depth_to_world_points(obs["depth"][..., 0] / 1000.0, step.intrinsics, step.pose), step.box)
         nearest = np.linalg.norm(ref["pointcloud"][:, None] - dense[None], axis=-1).min(axis=1)
         assert np.median(nearest) < 0.003 and np.percentile(nearest, 95) < 0.006  # pixel spacing about 4 mm
         assert pts[:, 2].min() >= step.box.low[2] and np.all(pts <= np.asarray(step.box.high))
@@ -72,8 +70,12 @@ def test_env_raw_depth_through_the_step_matches_the_env_points():
     # policy's depth step makes from it.
     from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
 
-    feats = pre.transform_features({PipelineFeatureType.OBSERVATION: {
-        "observation.depth": PolicyFeature(FeatureType.STATE, (DH, DW, 1))}, PipelineFeatureType.ACTION: {}})
+    feats = pre.transform_features(
+        {
+            PipelineFeatureType.OBSERVATION: {"observation.depth": PolicyFeature(FeatureType.STATE, (DH, DW, 1))},
+            PipelineFeatureType.ACTION: {},
+        }
+    )
     obs_feats = feats[PipelineFeatureType.OBSERVATION]
     assert obs_feats[DEPTH_KEY] == PolicyFeature(FeatureType.VISUAL, (1, DH, DW))
     assert obs_feats[OBS_POINTCLOUD].shape == (cfg.n_points, 3)
@@ -82,8 +84,9 @@ def test_env_raw_depth_through_the_step_matches_the_env_points():
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("mw") / "depth"
-    info = record(TASK, root, "local/mw-depth", episodes=1, max_steps=50, height=DH, width=DW, check_frames=1,
-                  progress=False)
+    info = record(
+        TASK, root, "local/mw-depth", episodes=1, max_steps=50, height=DH, width=DW, check_frames=1, progress=False
+    )
     return root, info
 
 
@@ -107,33 +110,70 @@ def test_lerobot_train_on_the_fly_then_lerobot_eval_on_raw_depth(recorded, tmp_p
     root, _ = recorded
     box = get_task(TASK).box
     run = tmp_path / "run"
-    _run([
-        str(BIN / "lerobot-train"), "--policy.type=pocketdp3", "--policy.push_to_hub=false", "--policy.device=cpu",
-        "--dataset.repo_id=local/mw-depth", f"--dataset.root={root}",
-        f"--policy.depth_key={DEPTH_KEY}", f"--policy.depth_box=[{','.join(map(str, (*box.low, *box.high)))}]",
-        "--policy.depth_pixel_stride=1",
-        "--steps=2", "--batch_size=4", "--save_freq=2", "--log_freq=1", "--num_workers=0",
-        *tracker_flags(), f"--output_dir={run}",
-    ])
+    _run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=pocketdp3",
+            "--policy.push_to_hub=false",
+            "--policy.device=cpu",
+            "--dataset.repo_id=local/mw-depth",
+            f"--dataset.root={root}",
+            f"--policy.depth_key={DEPTH_KEY}",
+            f"--policy.depth_box=[{','.join(map(str, (*box.low, *box.high)))}]",
+            "--policy.depth_pixel_stride=1",
+            "--steps=2",
+            "--batch_size=4",
+            "--save_freq=2",
+            "--log_freq=1",
+            "--num_workers=0",
+            *tracker_flags(),
+            f"--output_dir={run}",
+        ]
+    )
     ckpt = run / "checkpoints" / "last" / "pretrained_model"
     pre = json.loads((ckpt / "policy_preprocessor.json").read_text())
     names = [s.get("registry_name") for s in pre["steps"]]
     assert "pocketdp3_depth_to_pointcloud" in names  # the checkpoint carries the depth step and its camera
     out = tmp_path / "eval"
-    _run([
-        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu",
-        "--env.type=metaworld_pointcloud", f"--env.task={TASK}", "--env.use_depth=true",
-        f"--env.depth_height={DH}", f"--env.depth_width={DW}", "--env.episode_length=10", "--env.use_pixels=false",
-        "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false", f"--output_dir={out}",
-        *depth_eval_flags(DEPTH_KEY),
-    ])
+    _run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            "--policy.device=cpu",
+            "--env.type=metaworld_pointcloud",
+            f"--env.task={TASK}",
+            "--env.use_depth=true",
+            f"--env.depth_height={DH}",
+            f"--env.depth_width={DW}",
+            "--env.episode_length=10",
+            "--env.use_pixels=false",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={out}",
+            *depth_eval_flags(DEPTH_KEY),
+        ]
+    )
     result = json.loads((out / "eval_info.json").read_text())
     assert result["overall"]["n_episodes"] == 1
 
     # The robot loop's dry run replays the recorded episode through the same preprocessing and policy.
-    rollout = _run([sys.executable, str(Path(__file__).parents[1] / "examples" / "robot_rollout.py"),
-                    "--policy", str(ckpt), "--dry-run-root", str(root), "--dry-run-repo-id", "local/mw-depth",
-                    "--max-steps", "3", "--fps-search-height", "4"])
+    rollout = _run(
+        [
+            sys.executable,
+            str(Path(__file__).parents[1] / "examples" / "robot_rollout.py"),
+            "--policy",
+            str(ckpt),
+            "--dry-run-root",
+            str(root),
+            "--dry-run-repo-id",
+            "local/mw-depth",
+            "--max-steps",
+            "3",
+            "--fps-search-height",
+            "4",
+        ]
+    )
     lines = [line for line in rollout.stdout.splitlines() if line.startswith("step ")]
     assert len(lines) == 3 and all("depth->points" in line and "fps" in line and "total" in line for line in lines)
     assert "(new chunk)" in lines[0] and "mean_abs_action_error" in rollout.stdout
@@ -148,10 +188,13 @@ def test_lerobot_train_on_the_fly_then_lerobot_eval_on_raw_depth(recorded, tmp_p
     policy = PocketDP3Policy.from_pretrained(ckpt)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
     obs_hw = {**{n: float for n in STATE_NAMES}, "corner2_depth": (DH, DW, 1)}
-    features = {**hw_to_dataset_features(obs_hw, "observation"),
-                **hw_to_dataset_features({n: float for n in ACTION_NAMES}, "action")}
-    engine = sync_inference_engine()(policy, pre, post, features, list(ACTION_NAMES), task=TASK, device="cpu",
-                                 robot_type="sawyer")
+    features = {
+        **hw_to_dataset_features(obs_hw, "observation"),
+        **hw_to_dataset_features({n: float for n in ACTION_NAMES}, "action"),
+    }
+    engine = sync_inference_engine()(
+        policy, pre, post, features, list(ACTION_NAMES), task=TASK, device="cpu", robot_type="sawyer"
+    )
     robot_obs = {**{n: 0.1 for n in STATE_NAMES}, "corner2_depth": np.full((DH, DW, 1), 900, dtype=np.uint16)}
     action = engine.get_action(build_dataset_frame(features, robot_obs, prefix="observation"))
     assert action.shape == (4,) and torch.isfinite(action).all()
@@ -164,8 +207,18 @@ def test_recorder_writes_per_frame_calibration_instead_of_a_camera_file(tmp_path
     from lerobot_pocketdp3.depth import FrameCalibratedDepthToPointCloud
 
     root = tmp_path / "per-frame"
-    info = record(TASK, root, "local/mw-per-frame", episodes=1, max_steps=4, min_success_steps=0, height=DH,
-                  width=DW, per_frame_calibration=True, progress=False)
+    info = record(
+        TASK,
+        root,
+        "local/mw-per-frame",
+        episodes=1,
+        max_steps=4,
+        min_success_steps=0,
+        height=DH,
+        width=DW,
+        per_frame_calibration=True,
+        progress=False,
+    )
     assert info["calibration"].startswith("per-frame")
     meta = json.loads((root / "meta" / "info.json").read_text())
     assert read_dataset_calibration(root, DEPTH_KEY) is None  # no camera file: the frames carry it

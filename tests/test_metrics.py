@@ -38,11 +38,14 @@ def _points(rates):
     return [metrics.EvalPoint(step=i, success=r, n_episodes=20) for i, r in enumerate(rates)]
 
 
-@pytest.mark.parametrize("rates,expected", [
-    ([10, 20, 30, 40, 50, 60, 70], 50.0),
-    ([100, 0, 0, 0, 0, 0], 20.0),
-    ([50, 60, 70, 80, 90], 70.0),
-])
+@pytest.mark.parametrize(
+    "rates,expected",
+    [
+        ([10, 20, 30, 40, 50, 60, 70], 50.0),
+        ([100, 0, 0, 0, 0, 0], 20.0),
+        ([50, 60, 70, 80, 90], 70.0),
+    ],
+)
 def test_sr5_is_the_mean_of_the_five_best(rates, expected):
     assert metrics.sr5(_points(rates)) == pytest.approx(expected)
     assert metrics.sr5_or_none(_points(rates)) == pytest.approx(expected)
@@ -73,8 +76,17 @@ def test_nan_evaluations_are_ignored(tmp_path):
 def test_cli_writes_json_and_plot(tmp_path, capsys):
     eval_info = tmp_path / "eval_info.json"
     eval_info.write_text(json.dumps({"overall": {"pc_success": 95.0, "n_episodes": 20}}))
-    metrics.main([str(write_log(tmp_path)), "--final-eval", str(eval_info), "--plot", str(tmp_path / "c.png"),
-                  "--json", str(tmp_path / "r.json")])
+    metrics.main(
+        [
+            str(write_log(tmp_path)),
+            "--final-eval",
+            str(eval_info),
+            "--plot",
+            str(tmp_path / "c.png"),
+            "--json",
+            str(tmp_path / "r.json"),
+        ]
+    )
     out = capsys.readouterr().out
     # Two evaluations: no SR5, and the report says how many there were.
     assert "SR5: not reported, 2 scored evaluation(s); it is taken over at least 5" in out and "95.0% of 20" in out
@@ -85,8 +97,10 @@ def test_cli_writes_json_and_plot(tmp_path, capsys):
 
 def test_cli_reports_sr5_with_its_evaluation_count(tmp_path, capsys):
     head, first = LOG.split("INFO 2026-12-14 10:04:30")[0].split("INFO 2026-12-14 10:02:00", 1)
-    evals = "".join(("INFO 2026-12-14 10:02:00" + first).replace("{s1}", str(100 * (i + 1))).replace("{r1}", str(r))
-                    for i, r in enumerate([10.0, 20.0, 30.0, 40.0, 50.0, 60.0]))
+    evals = "".join(
+        ("INFO 2026-12-14 10:02:00" + first).replace("{s1}", str(100 * (i + 1))).replace("{r1}", str(r))
+        for i, r in enumerate([10.0, 20.0, 30.0, 40.0, 50.0, 60.0])
+    )
     log = tmp_path / "train.log"
     log.write_text((head + evals).replace("{{", "{").replace("}}", "}"))
     metrics.main([str(log), "--json", str(tmp_path / "r.json")])

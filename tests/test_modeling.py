@@ -19,8 +19,14 @@ def make_policy(seed: int = 0, **kwargs) -> PocketDP3Policy:
 
 @pytest.mark.parametrize("variant", ["tiny", "base"])
 def test_parameter_counts_match_the_official_network(variant):
-    policy = PocketDP3Policy(make_config(n_points=METAWORLD_SHAPES["points"], state_dim=METAWORLD_SHAPES["state"],
-                                         action_dim=METAWORLD_SHAPES["action"], variant=variant))
+    policy = PocketDP3Policy(
+        make_config(
+            n_points=METAWORLD_SHAPES["points"],
+            state_dim=METAWORLD_SHAPES["state"],
+            action_dim=METAWORLD_SHAPES["action"],
+            variant=variant,
+        )
+    )
     assert count_parameters(policy) == PINNED_PARAMS[variant]
     # The EMA copy is not trainable.
     assert sum(p.numel() for p in policy.parameters() if p.requires_grad) == PINNED_PARAMS[variant]
@@ -144,12 +150,15 @@ def test_select_action_uses_queues_like_lerobots_diffusion_policy():
 def _episode(cfg, n_steps: int, batch_size: int = 2, seed: int = 0) -> list[dict]:
     """n_steps distinct single-step observations: pointcloud (B, N, 3), state (B, S)."""
     g = torch.Generator().manual_seed(seed)
-    return [{k: torch.rand(batch_size, *ft.shape, generator=g) * 2 - 1 for k, ft in cfg.input_features.items()}
-            for _ in range(n_steps)]
+    return [
+        {k: torch.rand(batch_size, *ft.shape, generator=g) * 2 - 1 for k, ft in cfg.input_features.items()}
+        for _ in range(n_steps)
+    ]
 
 
-@pytest.mark.parametrize("n_obs_steps,n_action_steps,state_dim", [(2, 8, 9), (3, 5, 9), (2, 1, 9), (1, 8, 9),
-                                                                  (2, 8, None)])
+@pytest.mark.parametrize(
+    "n_obs_steps,n_action_steps,state_dim", [(2, 8, 9), (3, 5, 9), (2, 1, 9), (1, 8, 9), (2, 8, None)]
+)
 def test_history_encoded_as_it_arrives_gives_the_whole_history_actions(n_obs_steps, n_action_steps, state_dim):
     """select_action encodes each observation the next chunk uses when it arrives and reuses it: the actions are
     those of the whole history encoded in the chunk step, and each used observation is encoded once."""
@@ -203,7 +212,7 @@ def test_two_ddim_steps_run_at_timesteps_50_and_0():
 def test_ema_decay_schedule_and_update():
     policy = make_policy()
     assert policy.ema_decay(0) == 0.0 and policy.ema_decay(1) == 0.0
-    assert policy.ema_decay(2) == pytest.approx(1 - 2 ** -0.75)
+    assert policy.ema_decay(2) == pytest.approx(1 - 2**-0.75)
     assert policy.ema_decay(10**9) == 0.9999
     with torch.no_grad():
         for p in policy.model.parameters():
@@ -251,18 +260,27 @@ def _bad(key, fn):
     "message,mutate",
     [
         _bad("needs `observation.pointcloud`", lambda b: b.pop("observation.pointcloud")),
-        _bad("observation.pointcloud` must have shape", lambda b: b.update(
-            {"observation.pointcloud": b["observation.pointcloud"][..., :2]})),
-        _bad("observation steps", lambda b: b.update(
-            {"observation.pointcloud": b["observation.pointcloud"][:, :1]})),
-        _bad("`observation.pointcloud` contains 1 NaN", lambda b: b["observation.pointcloud"].__setitem__(
-            (0, 0, 0, 0), float("nan"))),
-        _bad("`observation.state` contains 1 NaN or inf", lambda b: b["observation.state"].__setitem__(
-            (0, 0, 0), float("inf"))),
-        _bad("observation.state` must end in dimension 9", lambda b: b.update(
-            {"observation.state": b["observation.state"][..., :7]})),
-        _bad("`action` must have shape \\(B, horizon=16, A=4\\), got \\(4, 16, 6\\)", lambda b: b.update(
-            {"action": torch.zeros(4, 16, 6)})),
+        _bad(
+            "observation.pointcloud` must have shape",
+            lambda b: b.update({"observation.pointcloud": b["observation.pointcloud"][..., :2]}),
+        ),
+        _bad("observation steps", lambda b: b.update({"observation.pointcloud": b["observation.pointcloud"][:, :1]})),
+        _bad(
+            "`observation.pointcloud` contains 1 NaN",
+            lambda b: b["observation.pointcloud"].__setitem__((0, 0, 0, 0), float("nan")),
+        ),
+        _bad(
+            "`observation.state` contains 1 NaN or inf",
+            lambda b: b["observation.state"].__setitem__((0, 0, 0), float("inf")),
+        ),
+        _bad(
+            "observation.state` must end in dimension 9",
+            lambda b: b.update({"observation.state": b["observation.state"][..., :7]}),
+        ),
+        _bad(
+            "`action` must have shape \\(B, horizon=16, A=4\\), got \\(4, 16, 6\\)",
+            lambda b: b.update({"action": torch.zeros(4, 16, 6)}),
+        ),
         _bad("needs `action`", lambda b: b.pop("action")),
     ],
 )

@@ -12,7 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-SCRIPT = r'''
+SCRIPT = r"""
 import importlib.abc, sys
 class Missing(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
@@ -45,7 +45,7 @@ except ImportError as err:
     print("ERROR:", err)
 assert not {"mujoco", "metaworld"} & set(sys.modules), sorted(m for m in sys.modules if "mujoco" in m)
 print("OK")
-'''
+"""
 
 
 def test_plugin_works_without_simulators_and_names_the_extra():

@@ -96,13 +96,19 @@ def test_a_checkpoint_keeps_the_choice_as_asked_so_it_is_made_again_where_it_loa
 
 
 def test_command_line_prints_the_resolved_choice():
-    out = subprocess.run([sys.executable, "-m", "lerobot_pocketdp3.precision", "--request", "false"],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "lerobot_pocketdp3.precision", "--request", "false"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     assert out.strip() == "false"
-    auto = subprocess.run([sys.executable, "-m", "lerobot_pocketdp3.precision"], capture_output=True, text=True,
-                          check=True).stdout.strip()
+    auto = subprocess.run(
+        [sys.executable, "-m", "lerobot_pocketdp3.precision"], capture_output=True, text=True, check=True
+    ).stdout.strip()
     assert auto == ("true" if precision.bf16_is_native("cpu") else "false")
-    described = subprocess.run([sys.executable, "-m", "lerobot_pocketdp3.precision", "--describe"],
-                               capture_output=True, text=True, check=True).stdout
+    described = subprocess.run(
+        [sys.executable, "-m", "lerobot_pocketdp3.precision", "--describe"], capture_output=True, text=True, check=True
+    ).stdout
     assert torch.backends.cpu.get_cpu_capability() in described
     assert described.startswith(precision.precision_name(auto == "true"))

@@ -44,8 +44,10 @@ def test_single_unbatched_observation_gives_one_action(as_numpy):
     rng = np.random.default_rng(0)
     pc = rng.uniform(-1, 1, (64, 3)).astype(np.float32)
     state = rng.uniform(0, 1, 9).astype(np.float32)
-    obs = {"observation.pointcloud": pc if as_numpy else torch.from_numpy(pc),
-           "observation.state": torch.from_numpy(state)}
+    obs = {
+        "observation.pointcloud": pc if as_numpy else torch.from_numpy(pc),
+        "observation.state": torch.from_numpy(state),
+    }
     batch = pre(obs)
     assert batch["observation.pointcloud"].shape == (1, 64, 3)
     assert batch["observation.state"].shape == (1, 9)

@@ -42,18 +42,29 @@ def fake_rs(monkeypatch):
 
 
 def camera_config(**kwargs) -> RealSenseCalibratedCameraConfig:
-    return RealSenseCalibratedCameraConfig(serial_number_or_name="123456789012", fps=30, width=W, height=H,
-                                           use_depth=True, use_rgb=False, warmup_s=1, **kwargs)
+    return RealSenseCalibratedCameraConfig(
+        serial_number_or_name="123456789012",
+        fps=30,
+        width=W,
+        height=H,
+        use_depth=True,
+        use_rgb=False,
+        warmup_s=1,
+        **kwargs,
+    )
 
 
 def test_selectable_in_robot_cameras():
     from lerobot.robots.so_follower import SOFollowerRobotConfig
 
-    cfg = draccus.parse(SOFollowerRobotConfig, args=[
-        "--port=/dev/null",
-        "--cameras={top: {type: intelrealsense_calibrated, serial_number_or_name: '123456789012', "
-        "width: 640, height: 480, fps: 30, use_depth: true, name: top}}",
-    ])
+    cfg = draccus.parse(
+        SOFollowerRobotConfig,
+        args=[
+            "--port=/dev/null",
+            "--cameras={top: {type: intelrealsense_calibrated, serial_number_or_name: '123456789012', "
+            "width: 640, height: 480, fps: 30, use_depth: true, name: top}}",
+        ],
+    )
     assert isinstance(cfg.cameras["top"], RealSenseCalibratedCameraConfig)
     assert cfg.cameras["top"].name == "top"
     with pytest.raises(ValueError, match="set use_depth: true"):
@@ -67,15 +78,23 @@ def record_dataset(root, n_frames: int, depth_source, tasks=("look",), extra_fea
     from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
 
     obs_hw = {"shoulder.pos": float, "elbow.pos": float, "top_depth": (H, W, 1)}
-    features = {**hw_to_dataset_features({"shoulder.pos": float, "elbow.pos": float}, "action"),
-                **hw_to_dataset_features(obs_hw, "observation"), **(extra_features or {})}
+    features = {
+        **hw_to_dataset_features({"shoulder.pos": float, "elbow.pos": float}, "action"),
+        **hw_to_dataset_features(obs_hw, "observation"),
+        **(extra_features or {}),
+    }
     ds = LeRobotDataset.create(repo_id="local/rs", fps=30, features=features, root=root, use_videos=True)
     for e, task in enumerate(tasks):
         for t in range(n_frames - e):
             values = {"shoulder.pos": 0.1 * t, "elbow.pos": -0.1 * t + e, "top_depth": depth_source()}
-            ds.add_frame({**build_dataset_frame(features, values, "observation"),
-                          **build_dataset_frame(features, values, "action"),
-                          **(extra_values() if extra_values else {}), "task": task})
+            ds.add_frame(
+                {
+                    **build_dataset_frame(features, values, "observation"),
+                    **build_dataset_frame(features, values, "action"),
+                    **(extra_values() if extra_values else {}),
+                    "task": task,
+                }
+            )
         ds.save_episode()
     ds.finalize()
     return ds
@@ -115,8 +134,9 @@ def test_camera_calibration_goes_into_the_dataset(fake_rs, tmp_path, model, dept
     fake_rs.calibration = calibration(depth_scale=depth_scale)
     pose_file = calibration().save(tmp_path / "pose.json")  # the extrinsic pose, from a hand-eye calibration
     cam_file = tmp_path / "top.json"
-    cams = make_cameras_from_configs({"top": camera_config(camera_file=str(cam_file), pose_file=str(pose_file),
-                                                           name="top")})
+    cams = make_cameras_from_configs(
+        {"top": camera_config(camera_file=str(cam_file), pose_file=str(pose_file), name="top")}
+    )
     cam = cams["top"]
     assert isinstance(cam, RealSenseCalibratedCamera)  # LeRobot's factory found the plugin class
     cam.connect()
@@ -131,8 +151,9 @@ def test_camera_calibration_goes_into_the_dataset(fake_rs, tmp_path, model, dept
         if route == "camera file":
             record_dataset(root, 3, cam.read_depth)
         else:
-            record_dataset(root, 3, cam.read_depth, extra_features=frame_calibration_features("top"),
-                           extra_values=cam.frame_values)
+            record_dataset(
+                root, 3, cam.read_depth, extra_features=frame_calibration_features("top"), extra_values=cam.frame_values
+            )
     finally:
         cam.disconnect()
     ds = LeRobotDataset("local/rs", root=root)
@@ -142,8 +163,9 @@ def test_camera_calibration_goes_into_the_dataset(fake_rs, tmp_path, model, dept
         assert read_dataset_calibration(root, KEY) is None  # nothing stored behind LeRobot's back
         assert calibrate_main(["--root", str(root), "--depth-key", KEY, "--camera-file", str(cam_file)]) == 0
         assert read_dataset_calibration(root, KEY) == calib
-        step = DepthToPointCloud(calibration=read_dataset_calibration(root, KEY), box=box_from_values(BOX),
-                                 n_points=128)
+        step = DepthToPointCloud(
+            calibration=read_dataset_calibration(root, KEY), box=box_from_values(BOX), n_points=128
+        )
         pts = step(depth_mm)
     else:
         item = LeRobotDataset("local/rs", root=root)[1]
@@ -184,12 +206,30 @@ def test_calibrate_cli_writes_intrinsics_and_pose_into_a_dataset(fake_rs, tmp_pa
     bad = ["--fx", "400", "--fy", "400", "--cx", "639.5", "--cy", "359.5", "--width", "1280", "--height", "720"]
     assert calibrate_main(["--root", str(root), "--depth-key", KEY, *bad]) == 2
     assert "the camera file is for (H, W) = (720, 1280)" in capsys.readouterr().err
-    args = ["--fx", str(intr.fx), "--fy", str(intr.fy), "--cx", str(intr.cx), "--cy", str(intr.cy),
-            "--width", str(W), "--height", str(H), "--serial", "42"]
+    args = [
+        "--fx",
+        str(intr.fx),
+        "--fy",
+        str(intr.fy),
+        "--cx",
+        str(intr.cx),
+        "--cy",
+        str(intr.cy),
+        "--width",
+        str(W),
+        "--height",
+        str(H),
+        "--serial",
+        "42",
+    ]
     assert calibrate_main(["--root", str(root), "--depth-key", KEY, *args]) == 0
     assert "no pose yet" in capsys.readouterr().out
-    assert calibrate_main(["--root", str(root), "--depth-key", KEY, *pose, "--out-camera-file",
-                           str(tmp_path / "cam.json")]) == 0  # intrinsics kept from the dataset, pose added
+    assert (
+        calibrate_main(
+            ["--root", str(root), "--depth-key", KEY, *pose, "--out-camera-file", str(tmp_path / "cam.json")]
+        )
+        == 0
+    )  # intrinsics kept from the dataset, pose added
     stored = read_dataset_calibration(root, KEY)
     assert stored.serial == "42" and stored.intrinsics == intr
     np.testing.assert_allclose(stored.pose().rotation_array, calibration().pose().rotation_array)
@@ -197,6 +237,19 @@ def test_calibrate_cli_writes_intrinsics_and_pose_into_a_dataset(fake_rs, tmp_pa
     info = json.loads((root / "meta" / "info.json").read_text())
     assert info["features"][KEY]["info"]["is_depth_map"] is True  # LeRobot's own entries untouched
     # Intrinsics straight from the (fake) device.
-    assert calibrate_main(["--from-realsense", "123456789012", "--width", str(W), "--height", str(H),
-                           "--out-camera-file", str(tmp_path / "dev.json")]) == 0
+    assert (
+        calibrate_main(
+            [
+                "--from-realsense",
+                "123456789012",
+                "--width",
+                str(W),
+                "--height",
+                str(H),
+                "--out-camera-file",
+                str(tmp_path / "dev.json"),
+            ]
+        )
+        == 0
+    )
     assert CameraCalibration.load(tmp_path / "dev.json").model.startswith("Intel RealSense D455")

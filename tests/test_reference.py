@@ -64,14 +64,16 @@ def test_same_condition_and_same_denoiser_output(variant):
     batch = make_batch(policy.config, batch_size=3, seed=3, with_action=False)
     with torch.no_grad():
         cond = policy.ema.encode(batch)
-        ref_cond = ref.global_condition({"point_cloud": batch["observation.pointcloud"],
-                                         "agent_pos": batch["observation.state"]})
+        ref_cond = ref.global_condition(
+            {"point_cloud": batch["observation.pointcloud"], "agent_pos": batch["observation.state"]}
+        )
         torch.testing.assert_close(ref_cond, cond, **TOL)
         g = torch.Generator().manual_seed(4)
         sample = torch.randn(3, policy.config.horizon, 4, generator=g)
         timesteps = torch.tensor([0, 37, 99])
-        torch.testing.assert_close(ref.model(sample, timesteps, global_cond=cond),
-                                   policy.ema.mixer(sample, timesteps, cond), **TOL)
+        torch.testing.assert_close(
+            ref.model(sample, timesteps, global_cond=cond), policy.ema.mixer(sample, timesteps, cond), **TOL
+        )
 
 
 @pytest.mark.parametrize("variant,steps", [("tiny", 1), ("tiny", 2), ("tiny", 10), ("base", 2)])
@@ -81,8 +83,9 @@ def test_same_sampled_actions_for_the_same_noise(variant, steps):
     batch = make_batch(policy.config, batch_size=2, seed=5, with_action=False)
     noise = torch.randn(2, policy.config.horizon, 4, generator=torch.Generator().manual_seed(6))
     ours = policy.predict_action_chunk(batch, noise=noise)
-    cond = ref.global_condition({"point_cloud": batch["observation.pointcloud"],
-                                 "agent_pos": batch["observation.state"]})
+    cond = ref.global_condition(
+        {"point_cloud": batch["observation.pointcloud"], "agent_pos": batch["observation.state"]}
+    )
     start = policy.config.n_obs_steps - 1
     theirs = ref.conditional_sample(cond, noise=noise)[:, start : start + policy.config.n_action_steps]
     torch.testing.assert_close(theirs, ours, **TOL)
@@ -101,6 +104,7 @@ def test_same_unnormalised_actions_end_to_end():
     raw = make_batch(policy.config, batch_size=2, seed=7, with_action=False)
     noise = torch.randn(2, policy.config.horizon, 4, generator=torch.Generator().manual_seed(8))
     ours = post(policy.predict_action_chunk(pre(dict(raw)), noise=noise))
-    theirs = ref.predict_action({"point_cloud": raw["observation.pointcloud"],
-                                 "agent_pos": raw["observation.state"]}, noise=noise)["action"]
+    theirs = ref.predict_action(
+        {"point_cloud": raw["observation.pointcloud"], "agent_pos": raw["observation.state"]}, noise=noise
+    )["action"]
     torch.testing.assert_close(theirs, ours, atol=1e-5, rtol=1e-5)

@@ -27,8 +27,21 @@ def _partials(parent: Path) -> list[Path]:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_interrupted_collection_leaves_nothing_and_a_rerun_succeeds(tmp_path, sig):
     root = tmp_path / "mw-reach"
-    cmd = [str(BIN / "lerobot-pocketdp3-collect"), "--task", TASK, "--episodes", "200", "--root", str(root),
-           "--repo-id", "local/reach", "--no-image", "--no-progress", "--min-success-steps", "0"]
+    cmd = [
+        str(BIN / "lerobot-pocketdp3-collect"),
+        "--task",
+        TASK,
+        "--episodes",
+        "200",
+        "--root",
+        str(root),
+        "--repo-id",
+        "local/reach",
+        "--no-image",
+        "--no-progress",
+        "--min-success-steps",
+        "0",
+    ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
@@ -52,7 +65,17 @@ def test_interrupted_collection_leaves_nothing_and_a_rerun_succeeds(tmp_path, si
     assert not root.exists()
     assert _partials(tmp_path) == []
 
-    result = collect(CollectConfig(task=TASK, root=root, repo_id="local/reach", episodes=1, max_steps=10,
-                                   min_success_steps=0, include_image=False, progress=False))
+    result = collect(
+        CollectConfig(
+            task=TASK,
+            root=root,
+            repo_id="local/reach",
+            episodes=1,
+            max_steps=10,
+            min_success_steps=0,
+            include_image=False,
+            progress=False,
+        )
+    )
     assert result.episodes == 1 and json.loads((root / COLLECTION_INFO_FILE).read_text())["episode_seeds"] == [0]
     assert _partials(tmp_path) == []

@@ -43,9 +43,14 @@ def _actions(ckpt, obs: list[dict], seed: int) -> torch.Tensor:
 def test_same_checkpoint_seed_and_observation_give_the_same_actions(tmp_path):
     ckpt = _checkpoint(tmp_path)
     g = torch.Generator().manual_seed(0)
-    obs = [{"observation.pointcloud": torch.rand(64, 3, generator=g) * torch.tensor([1.0, 0.7, 0.6])
+    obs = [
+        {
+            "observation.pointcloud": torch.rand(64, 3, generator=g) * torch.tensor([1.0, 0.7, 0.6])
             + torch.tensor([-0.5, 0.2, 0.0]),
-            "observation.state": torch.rand(9, generator=g) * 2 - 1} for _ in range(10)]
+            "observation.state": torch.rand(9, generator=g) * 2 - 1,
+        }
+        for _ in range(10)
+    ]
     a = _actions(ckpt, obs, seed=11)
     b = _actions(ckpt, obs, seed=11)
     assert a.shape == (10, 1, 4)

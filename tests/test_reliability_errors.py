@@ -19,27 +19,39 @@ def test_dataset_without_a_point_cloud_says_how_to_make_one(tmp_path):
 
     features = synthetic_features()
     del features["observation.pointcloud"]
-    ds = LeRobotDataset.create(repo_id="local/nopc", fps=10, features=features, root=tmp_path / "nopc",
-                               use_videos=False)
+    ds = LeRobotDataset.create(
+        repo_id="local/nopc", fps=10, features=features, root=tmp_path / "nopc", use_videos=False
+    )
     for _ in range(3):
         ds.add_frame({"observation.state": np.zeros(9, np.float32), "action": np.zeros(4, np.float32), "task": "t"})
     ds.save_episode()
     ds.finalize()
     cfg = PreTrainedConfig.get_choice_class("pocketdp3")(device="cpu")
-    with pytest.raises(ValueError, match=r"needs a point-cloud input feature `observation.pointcloud`.*got input "
-                                         r"features \['observation.state'\].*lerobot-pocketdp3-collect.*"
-                                         r"depth_to_world_points"):
+    with pytest.raises(
+        ValueError,
+        match=r"needs a point-cloud input feature `observation.pointcloud`.*got input "
+        r"features \['observation.state'\].*lerobot-pocketdp3-collect.*"
+        r"depth_to_world_points",
+    ):
         make_policy(cfg, ds_meta=LeRobotDataset("local/nopc", root=tmp_path / "nopc").meta)  # as lerobot-train
 
 
 def test_point_clouds_of_mixed_sizes(tmp_path):
     # Recording: LeRobot refuses a frame whose cloud has another size than the dataset's feature.
-    ds = LeRobotDataset.create(repo_id="local/mixed", fps=10, features=synthetic_features(64),
-                               root=tmp_path / "mixed", use_videos=False)
-    frame = {"observation.pointcloud": np.zeros((32, 3), np.float32), "observation.state": np.zeros(9, np.float32),
-             "action": np.zeros(4, np.float32), "task": "t"}
-    with pytest.raises(ValueError, match=r"'observation.pointcloud' of shape '\(32, 3\)' does not have the "
-                                         r"expected shape '\(64, 3\)'"):
+    ds = LeRobotDataset.create(
+        repo_id="local/mixed", fps=10, features=synthetic_features(64), root=tmp_path / "mixed", use_videos=False
+    )
+    frame = {
+        "observation.pointcloud": np.zeros((32, 3), np.float32),
+        "observation.state": np.zeros(9, np.float32),
+        "action": np.zeros(4, np.float32),
+        "task": "t",
+    }
+    with pytest.raises(
+        ValueError,
+        match=r"'observation.pointcloud' of shape '\(32, 3\)' does not have the "
+        r"expected shape '\(64, 3\)'",
+    ):
         ds.add_frame(frame)
     # Training and inference: a policy configured for 64 points refuses clouds of 32, before any computation.
     policy = PocketDP3Policy(make_config(n_points=64))
@@ -49,8 +61,9 @@ def test_point_clouds_of_mixed_sizes(tmp_path):
     with pytest.raises(ValueError, match=message):
         policy.forward(batch)
     with pytest.raises(ValueError, match=message):
-        policy.eval().select_action({"observation.pointcloud": torch.zeros(1, 32, 3),
-                                     "observation.state": torch.zeros(1, 9)})
+        policy.eval().select_action(
+            {"observation.pointcloud": torch.zeros(1, 32, 3), "observation.state": torch.zeros(1, 9)}
+        )
 
 
 @pytest.mark.parametrize("damage", ["truncated", "garbage", "empty"])
@@ -58,10 +71,14 @@ def test_truncated_or_corrupted_weights(tmp_path, damage):
     PocketDP3Policy(make_config()).save_pretrained(tmp_path / "ckpt")
     weights = tmp_path / "ckpt" / "model.safetensors"
     data = weights.read_bytes()
-    weights.write_bytes({"truncated": data[: len(data) // 2], "garbage": b"\x07" * 64 + data[64:],
-                         "empty": b""}[damage])
-    with pytest.raises(ValueError, match=r"model.safetensors cannot be read .*truncated or corrupted.*copy or "
-                                         r"download it again"):
+    weights.write_bytes(
+        {"truncated": data[: len(data) // 2], "garbage": b"\x07" * 64 + data[64:], "empty": b""}[damage]
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"model.safetensors cannot be read .*truncated or corrupted.*copy or "
+        r"download it again",
+    ):
         PocketDP3Policy.from_pretrained(tmp_path / "ckpt")
 
 
@@ -69,14 +86,20 @@ def test_checkpoint_of_another_policy_type(tmp_path):
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
     DiffusionConfig(device="cpu").save_pretrained(tmp_path / "diffusion")
-    with pytest.raises(TypeError, match=r"needs a PocketDP3Config, got DiffusionConfig \(policy type 'diffusion'\)"
-                                        r".*get_policy_class\('diffusion'\)"):
+    with pytest.raises(
+        TypeError,
+        match=r"needs a PocketDP3Config, got DiffusionConfig \(policy type 'diffusion'\)"
+        r".*get_policy_class\('diffusion'\)",
+    ):
         PocketDP3Policy.from_pretrained(tmp_path / "diffusion")
 
 
 def test_unknown_env_task_lists_the_known_ones():
-    with pytest.raises(ValueError, match=r"unknown MetaWorld task 'stack-the-cubes' \(50 v3 tasks known\); "
-                                         r".*known tasks: assembly-v3, basketball-v3, .*window-open-v3"):
+    with pytest.raises(
+        ValueError,
+        match=r"unknown MetaWorld task 'stack-the-cubes' \(50 v3 tasks known\); "
+        r".*known tasks: assembly-v3, basketball-v3, .*window-open-v3",
+    ):
         MetaWorldPointCloudEnvConfig(task="stack-the-cubes")
     with pytest.raises(ValueError, match=r"did you mean assembly-v3"):
         MetaWorldPointCloudEnvConfig(task="assembly-v2")
@@ -86,15 +109,21 @@ def test_unknown_env_task_lists_the_known_ones():
 def test_dataset_with_another_action_dimension_than_the_env(tmp_path):
     # A policy trained on 3-d actions: its checkpoint refuses an env config's 4-d actions (lerobot-eval) ...
     PocketDP3Policy(make_config(action_dim=3)).save_pretrained(tmp_path / "ckpt3")
-    with pytest.raises(ValueError, match=r"acts in 3 dimensions but the config \(from the env or dataset\) in 4.*"
-                                         r"evaluate on the env the data came from"):
+    with pytest.raises(
+        ValueError,
+        match=r"acts in 3 dimensions but the config \(from the env or dataset\) in 4.*"
+        r"evaluate on the env the data came from",
+    ):
         PocketDP3Policy.from_pretrained(tmp_path / "ckpt3", config=make_config(action_dim=4))
     # ... and the env refuses its actions (evaluation during lerobot-train).
     env = MetaWorldPointCloudEnv("reach-v3", use_pixels=False)
     try:
         env.reset(seed=0)
-        with pytest.raises(ValueError, match=r"reach-v3: action must have shape \(4,\), got \(3,\).*dataset whose "
-                                             r"action dimension is not 4.*lerobot-pocketdp3-collect"):
+        with pytest.raises(
+            ValueError,
+            match=r"reach-v3: action must have shape \(4,\), got \(3,\).*dataset whose "
+            r"action dimension is not 4.*lerobot-pocketdp3-collect",
+        ):
             env.step(np.zeros(3, np.float32))
     finally:
         env.close()

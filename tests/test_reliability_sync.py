@@ -74,8 +74,12 @@ def test_without_the_switch_a_late_nan_batch_is_not_checked_but_inference_always
     assert torch.isnan(loss)
     policy.eval()
     with pytest.raises(ValueError, match="`observation.pointcloud` contains 1 NaN or inf"):
-        policy.select_action({"observation.pointcloud": late["observation.pointcloud"][:, 0],
-                              "observation.state": late["observation.state"][:, 0]})
+        policy.select_action(
+            {
+                "observation.pointcloud": late["observation.pointcloud"][:, 0],
+                "observation.state": late["observation.state"][:, 0],
+            }
+        )
 
 
 def test_a_fresh_policy_object_checks_its_first_batches_again():

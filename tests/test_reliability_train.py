@@ -32,12 +32,21 @@ from synthetic import write_synthetic_dataset
 
 BIN = Path(sys.executable).parent
 N = 3  # resume at step N of a 2N-step run
-COMMON = ["--policy.type=pocketdp3", "--policy.device=cpu", "--policy.push_to_hub=false",
-          "--dataset.repo_id=local/synthetic", "--batch_size=4", "--log_freq=1", "--num_workers=0",
-          *tracker_flags(), "--seed=7",
-          # A 2-step warm-up puts most steps on the cosine part of the schedule, so a resumed LR schedule that
-          # restarted (or skipped) would change the weights; a large LR makes every step move them visibly.
-          "--policy.scheduler_warmup_steps=2", "--policy.optimizer_lr=3e-3"]
+COMMON = [
+    "--policy.type=pocketdp3",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--dataset.repo_id=local/synthetic",
+    "--batch_size=4",
+    "--log_freq=1",
+    "--num_workers=0",
+    *tracker_flags(),
+    "--seed=7",
+    # A 2-step warm-up puts most steps on the cosine part of the schedule, so a resumed LR schedule that
+    # restarted (or skipped) would change the weights; a large LR makes every step move them visibly.
+    "--policy.scheduler_warmup_steps=2",
+    "--policy.optimizer_lr=3e-3",
+]
 _STEP_LINE = re.compile(r"step:(\d+) .*loss:([-0-9.e]+) grdn:([-0-9.e]+) lr:([-0-9.e+]+)")
 
 
@@ -116,8 +125,10 @@ def test_resume_ends_where_the_uninterrupted_run_ends(full_run, data):
     assert sorted(resumed) == list(range(N + 1, 2 * N + 1))
     assert all(resumed[s] == full_curve[s] for s in resumed), (resumed, full_curve)
     # ... and the step-N state really differs from step 2N (the comparison can fail).
-    assert not torch.equal(_tensors(full / "checkpoints" / f"{N:06d}")["model/model.mixer.output_proj.weight"],
-                           ta["model/model.mixer.output_proj.weight"])
+    assert not torch.equal(
+        _tensors(full / "checkpoints" / f"{N:06d}")["model/model.mixer.output_proj.weight"],
+        ta["model/model.mixer.output_proj.weight"],
+    )
 
 
 @pytest.mark.slow
@@ -139,8 +150,13 @@ def test_two_runs_with_the_same_seed_give_the_same_loss_curve(full_run, data):
 @pytest.mark.slow
 def test_sigterm_during_training_leaves_a_loadable_resumable_checkpoint(data):
     out = data.parent / "killed"
-    proc = subprocess.Popen(_cmd(data, out, "--steps=100000", "--save_freq=2"), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, env=_env())
+    proc = subprocess.Popen(
+        _cmd(data, out, "--steps=100000", "--save_freq=2"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(),
+    )
     try:
         deadline = time.monotonic() + 300
         first = out / "checkpoints" / "000002" / "training_state" / "training_step.json"
@@ -160,8 +176,15 @@ def test_sigterm_during_training_leaves_a_loadable_resumable_checkpoint(data):
     policy = PocketDP3Policy.from_pretrained(last / "pretrained_model")
     assert int(policy.ema_step) == step
     config = last / "pretrained_model" / "train_config.json"
-    _run([str(BIN / "lerobot-train"), f"--config_path={config}", "--resume=true", f"--steps={step + 2}",
-          f"--save_freq={step + 2}"])
+    _run(
+        [
+            str(BIN / "lerobot-train"),
+            f"--config_path={config}",
+            "--resume=true",
+            f"--steps={step + 2}",
+            f"--save_freq={step + 2}",
+        ]
+    )
     resumed = out / "checkpoints" / f"{step + 2:06d}"
     assert _json(resumed, "training_step.json")["step"] == step + 2
     assert int(PocketDP3Policy.from_pretrained(resumed / "pretrained_model").ema_step) == step + 2
@@ -169,7 +192,7 @@ def test_sigterm_during_training_leaves_a_loadable_resumable_checkpoint(data):
 
 # A test-only spy, loaded through sitecustomize in each torchrun worker: it records the global RNG state and the
 # noise and timesteps PocketDP3 draws on each training step, per rank.
-_SPY = '''
+_SPY = """
 import os
 if os.environ.get("POCKETDP3_DRAW_SPY") and "RANK" in os.environ:
     import torch
@@ -192,7 +215,7 @@ if os.environ.get("POCKETDP3_DRAW_SPY") and "RANK" in os.environ:
 
     m.PocketDP3Model.compute_loss = compute_loss
     DDIMScheduler.add_noise = add_noise
-'''
+"""
 
 
 @pytest.mark.slow
@@ -201,11 +224,17 @@ def test_two_ranks_with_torchrun_train_checkpoint_and_draw_different_noise(data,
     spy_dir.mkdir()
     dumps.mkdir()
     (spy_dir / "sitecustomize.py").write_text(_SPY)
-    env = _env(POCKETDP3_DRAW_SPY=str(dumps),
-               PYTHONPATH=os.pathsep.join([str(spy_dir), os.environ.get("PYTHONPATH", "")]))
+    env = _env(
+        POCKETDP3_DRAW_SPY=str(dumps), PYTHONPATH=os.pathsep.join([str(spy_dir), os.environ.get("PYTHONPATH", "")])
+    )
     out = tmp_path / "ddp"
-    cmd = [str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-train"),
-           *_cmd(data, out, "--steps=2", "--save_freq=2")[1:]]
+    cmd = [
+        str(BIN / "torchrun"),
+        "--standalone",
+        "--nproc_per_node=2",
+        str(BIN / "lerobot-train"),
+        *_cmd(data, out, "--steps=2", "--save_freq=2")[1:],
+    ]
     log = _run(cmd, env=env)
     assert re.search(r"Effective batch size: 4 x 2 (dp workers .*)?= 8", log), log[-2000:]  # 0.6 and 0.7 wording
     ckpt = out / "checkpoints" / "last"

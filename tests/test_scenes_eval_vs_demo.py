@@ -57,12 +57,14 @@ class _SceneSpy:
 
         def reset(env, *, seed=None, options=None):
             obs, info = original(env, seed=seed, options=options)
-            self.scenes.append({
-                "stream": env.scene_stream,
-                "seed": seed,
-                "placement": np.array(env._sim.env._last_rand_vec, dtype=np.float64).copy(),
-                "pointcloud": obs["pointcloud"].copy(),
-            })
+            self.scenes.append(
+                {
+                    "stream": env.scene_stream,
+                    "seed": seed,
+                    "placement": np.array(env._sim.env._last_rand_vec, dtype=np.float64).copy(),
+                    "pointcloud": obs["pointcloud"].copy(),
+                }
+            )
             return obs, info
 
         monkeypatch.setattr(mw.MetaWorldPointCloudEnv, "reset", reset)
@@ -81,8 +83,18 @@ def demos(tmp_path_factory):
     spy = _SceneSpy(mp)
     root = tmp_path_factory.mktemp("scenes") / "demos"
     try:
-        result = collect(CollectConfig(task=TASK, root=root, repo_id="local/scenes", episodes=N_DEMOS, max_steps=2,
-                                       min_success_steps=0, include_image=False, progress=False))
+        result = collect(
+            CollectConfig(
+                task=TASK,
+                root=root,
+                repo_id="local/scenes",
+                episodes=N_DEMOS,
+                max_steps=2,
+                min_success_steps=0,
+                include_image=False,
+                progress=False,
+            )
+        )
     finally:
         mp.undo()
     assert result.seeds == list(range(N_DEMOS))
@@ -106,9 +118,11 @@ def _evaluation_scenes(ds, start_seed: int, eval_cfg, monkeypatch) -> list[dict]
     from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 
     features = dataset_to_policy_features(ds.meta.features)
-    cfg = PocketDP3Config(device="cpu",
-                          input_features={k: v for k, v in features.items() if v.type is not FeatureType.ACTION},
-                          output_features={k: v for k, v in features.items() if v.type is FeatureType.ACTION})
+    cfg = PocketDP3Config(
+        device="cpu",
+        input_features={k: v for k, v in features.items() if v.type is not FeatureType.ACTION},
+        output_features={k: v for k, v in features.items() if v.type is FeatureType.ACTION},
+    )
     torch.manual_seed(0)
     policy = PocketDP3Policy(cfg).eval()
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
@@ -118,9 +132,16 @@ def _evaluation_scenes(ds, start_seed: int, eval_cfg, monkeypatch) -> list[dict]
     envs = make_env(env_cfg, n_envs=eval_cfg.batch_size, use_async_envs=False)
     try:
         with torch.no_grad():
-            info = eval_policy_all(envs=envs, policy=policy, env_preprocessor=env_pre, env_postprocessor=env_post,
-                                   preprocessor=pre, postprocessor=post, n_episodes=eval_cfg.n_episodes,
-                                   start_seed=start_seed)
+            info = eval_policy_all(
+                envs=envs,
+                policy=policy,
+                env_preprocessor=env_pre,
+                env_postprocessor=env_post,
+                preprocessor=pre,
+                postprocessor=post,
+                n_episodes=eval_cfg.n_episodes,
+                start_seed=start_seed,
+            )
     finally:
         for group in envs.values():
             for vec in group.values():

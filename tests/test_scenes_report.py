@@ -31,13 +31,16 @@ INFO 2026-12-15 01:30:40 ot_train.py:736 Suite overall aggregated: {{'avg_sum_re
 FRESH = "fresh scenes at every evaluation (round k at the k-th)"
 
 
-@pytest.mark.parametrize("env,seed,expected", [
-    ("metaworld_pointcloud", "0", "20 evaluation-stream episodes, seeds 0-19, " + FRESH),
-    ("metaworld_pointcloud", "1000", "20 evaluation-stream episodes, seeds 1000-1019, " + FRESH),
-    ("metaworld_pointcloud", "None", "20 evaluation-stream episodes, unseeded, " + FRESH),
-    # LeRobot's own MetaWorld env passes seeds straight to the simulator: no guarantee, and the report says so.
-    ("metaworld", "0", "20 episodes of metaworld, seeds 0-19 (no scene streams: they may replay demo scenes)"),
-])
+@pytest.mark.parametrize(
+    "env,seed,expected",
+    [
+        ("metaworld_pointcloud", "0", "20 evaluation-stream episodes, seeds 0-19, " + FRESH),
+        ("metaworld_pointcloud", "1000", "20 evaluation-stream episodes, seeds 1000-1019, " + FRESH),
+        ("metaworld_pointcloud", "None", "20 evaluation-stream episodes, unseeded, " + FRESH),
+        # LeRobot's own MetaWorld env passes seeds straight to the simulator: no guarantee, and the report says so.
+        ("metaworld", "0", "20 episodes of metaworld, seeds 0-19 (no scene streams: they may replay demo scenes)"),
+    ],
+)
 def test_training_evaluations_name_their_scenes(tmp_path, env, seed, expected):
     log = tmp_path / "train.log"
     log.write_text(LOG.format(env=env, seed=seed))

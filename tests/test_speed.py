@@ -187,8 +187,9 @@ def test_sampled_actions_match_today(variant, steps, atol):
     old.eval()
     batch = make_batch(new.config, 3, with_action=False)
     noise = torch.randn(3, 16, 4, generator=torch.Generator().manual_seed(1))
-    torch.testing.assert_close(new.predict_action_chunk(batch, noise=noise),
-                               old.predict_action_chunk(batch, noise=noise), rtol=0, atol=atol)
+    torch.testing.assert_close(
+        new.predict_action_chunk(batch, noise=noise), old.predict_action_chunk(batch, noise=noise), rtol=0, atol=atol
+    )
 
 
 def _scene(seed: int):
@@ -211,7 +212,8 @@ def _scene(seed: int):
 def test_fused_back_projection_and_crop_give_todays_points(seed):
     pipe, depth = _scene(seed)
     expected = pointcloud_today.crop_to_box(
-        pointcloud_today.depth_to_world_points(depth, pipe.intrinsics, pipe.pose, pipe.rays), pipe.box)
+        pointcloud_today.depth_to_world_points(depth, pipe.intrinsics, pipe.pose, pipe.rays), pipe.box
+    )
     fused = pipe.world_points_in_box(depth)
     assert 128 < len(fused) < depth.size
     np.testing.assert_array_equal(fused, expected)

@@ -25,10 +25,21 @@ def _env(**extra) -> dict:
 
 
 def _train(tmp_path: Path, *args: str, env=None) -> subprocess.CompletedProcess:
-    cmd = [str(BIN / "lerobot-train"), "--policy.type=pocketdp3", "--policy.device=cpu",
-           "--dataset.repo_id=local/synthetic", f"--dataset.root={tmp_path / 'data'}", "--steps=6",
-           "--batch_size=4", "--save_freq=6", "--log_freq=3", "--num_workers=0", *tracker_flags(),
-           f"--output_dir={tmp_path / 'run'}", *args]
+    cmd = [
+        str(BIN / "lerobot-train"),
+        "--policy.type=pocketdp3",
+        "--policy.device=cpu",
+        "--dataset.repo_id=local/synthetic",
+        f"--dataset.root={tmp_path / 'data'}",
+        "--steps=6",
+        "--batch_size=4",
+        "--save_freq=6",
+        "--log_freq=3",
+        "--num_workers=0",
+        *tracker_flags(),
+        f"--output_dir={tmp_path / 'run'}",
+        *args,
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True, env=env or _env(), timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     return result
@@ -63,15 +74,23 @@ def test_lerobot_train_writes_a_checkpoint_that_loads_and_acts(trained):
 def test_push_to_hub_uploads_model_config_processors_and_card(trained):
     """lerobot-train with --policy.push_to_hub=true; the Hub client's upload is a local stub (see hub_stub)."""
     hub = trained / "hub"
-    env = _env(PYTHONPATH=os.pathsep.join([str(STUB), os.environ.get("PYTHONPATH", "")]),
-               POCKETDP3_HUB_STUB_DIR=str(hub))
+    env = _env(
+        PYTHONPATH=os.pathsep.join([str(STUB), os.environ.get("PYTHONPATH", "")]), POCKETDP3_HUB_STUB_DIR=str(hub)
+    )
     run = trained / "run_push"
-    result = _train(trained, "--policy.push_to_hub=true", "--policy.repo_id=user/pocketdp3-test",
-                    f"--output_dir={run}", env=env)
+    result = _train(
+        trained, "--policy.push_to_hub=true", "--policy.repo_id=user/pocketdp3-test", f"--output_dir={run}", env=env
+    )
     repo = hub / "user" / "pocketdp3-test"
     names = {p.name for p in repo.iterdir()}
-    assert {"model.safetensors", "config.json", "train_config.json", "README.md",
-            "policy_preprocessor.json", "policy_postprocessor.json"} <= names, (names, result.stderr[-2000:])
+    assert {
+        "model.safetensors",
+        "config.json",
+        "train_config.json",
+        "README.md",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= names, (names, result.stderr[-2000:])
     assert "pocketdp3" in (repo / "README.md").read_text()
     # What was "uploaded" loads like any checkpoint.
     policy = PocketDP3Policy.from_pretrained(repo)

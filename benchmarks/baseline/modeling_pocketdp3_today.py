@@ -85,9 +85,7 @@ class ObservationEncoder(nn.Module):
     def __init__(self, config: PocketDP3Config):
         super().__init__()
         self.point_channels = config.point_channels
-        self.pointcloud = PointCloudEncoder(
-            self.point_channels, config.pointnet_hidden_dims, config.encoder_output_dim
-        )
+        self.pointcloud = PointCloudEncoder(self.point_channels, config.pointnet_hidden_dims, config.encoder_output_dim)
         state_ft = config.robot_state_feature
         self.state = StateEncoder(state_ft.shape[0], config.state_mlp_dims) if state_ft is not None else None
         per_step = config.encoder_output_dim + (config.state_mlp_dims[-1] if self.state is not None else 0)
@@ -150,14 +148,11 @@ class DiffusionMixer(nn.Module):
         super().__init__()
         d = config.hidden_size
         self.timestep_embed_dim = config.timestep_embed_dim
-        self.timestep_mlp = _mlp(config.timestep_embed_dim, 4 * config.timestep_embed_dim,
-                                 config.timestep_embed_dim)
+        self.timestep_mlp = _mlp(config.timestep_embed_dim, 4 * config.timestep_embed_dim, config.timestep_embed_dim)
         self.timestep_proj = nn.Linear(config.timestep_embed_dim, d)
         self.cond_proj = nn.Linear(cond_dim, d)
         self.input_proj = nn.Linear(action_dim, d)
-        self.blocks = nn.ModuleList(
-            [MixerBlock(config.horizon, d, config.mlp_ratio) for _ in range(config.num_blocks)]
-        )
+        self.blocks = nn.ModuleList([MixerBlock(config.horizon, d, config.mlp_ratio) for _ in range(config.num_blocks)])
         self.output_proj = nn.Linear(d, action_dim)
 
     def condition(self, timesteps: Tensor, global_cond: Tensor) -> Tensor:
@@ -205,15 +200,17 @@ class PocketDP3Model(nn.Module):
         """pointcloud (B, T, N, C), state (B, T, S) -> condition (B, G)."""
         return self.obs_encoder(batch[OBS_POINTCLOUD], batch.get(OBS_STATE))
 
-    def compute_loss(self, batch: dict[str, Tensor], scheduler: DDIMScheduler,
-                     generator: torch.Generator | None = None) -> Tensor:
+    def compute_loss(
+        self, batch: dict[str, Tensor], scheduler: DDIMScheduler, generator: torch.Generator | None = None
+    ) -> Tensor:
         """Diffusion loss on a training batch with `action` (B, H, A); masked by `action_is_pad` (B, H)."""
         actions = batch[ACTION]
         b = actions.shape[0]
         cond = self.encode(batch)
         noise = torch.randn(actions.shape, device=actions.device, dtype=actions.dtype, generator=generator)
-        timesteps = torch.randint(0, scheduler.config.num_train_timesteps, (b,), device=actions.device,
-                                  generator=generator)
+        timesteps = torch.randint(
+            0, scheduler.config.num_train_timesteps, (b,), device=actions.device, generator=generator
+        )
         noisy = scheduler.add_noise(actions, noise, timesteps)
         pred = self.mixer(noisy, timesteps, cond)
         target = actions if self.config.prediction_type == "sample" else noise
@@ -224,8 +221,14 @@ class PocketDP3Model(nn.Module):
         return loss.mean()
 
     @torch.no_grad()
-    def sample(self, cond: Tensor, scheduler: DDIMScheduler, num_inference_steps: int,
-               noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
+    def sample(
+        self,
+        cond: Tensor,
+        scheduler: DDIMScheduler,
+        num_inference_steps: int,
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
         """DDIM sampling of an action chunk: condition (B, G) -> normalised actions (B, H, A)."""
         b = cond.shape[0]
         shape = (b, self.config.horizon, self.config.action_feature.shape[0])
@@ -233,8 +236,7 @@ class PocketDP3Model(nn.Module):
             x = torch.randn(shape, device=cond.device, dtype=cond.dtype, generator=generator)
         else:
             if tuple(noise.shape) != shape:
-                raise ValueError(f"`noise` must have shape {shape} (B, horizon, action dim), got "
-                                 f"{tuple(noise.shape)}")
+                raise ValueError(f"`noise` must have shape {shape} (B, horizon, action dim), got {tuple(noise.shape)}")
             x = noise.to(device=cond.device, dtype=cond.dtype)
         scheduler.set_timesteps(num_inference_steps, device=cond.device)
         for t in scheduler.timesteps:
@@ -262,21 +264,24 @@ def check_observation(batch: dict[str, Tensor], config: PocketDP3Config, step_di
     channels = config.pointcloud_feature.shape[-1]
     if pc.ndim != step_dims + 2 or pc.shape[-1] != channels or pc.shape[-2] < 1:
         lead = "(B, N, C)" if step_dims == 1 else "(B, T, N, C)"
-        raise ValueError(f"`{OBS_POINTCLOUD}` must have shape {lead} with C={channels} and N >= 1, got "
-                         f"{tuple(pc.shape)}")
+        raise ValueError(
+            f"`{OBS_POINTCLOUD}` must have shape {lead} with C={channels} and N >= 1, got {tuple(pc.shape)}"
+        )
     if step_dims == 2 and pc.shape[1] != config.n_obs_steps:
-        raise ValueError(f"`{OBS_POINTCLOUD}` must have {config.n_obs_steps} observation steps (dim 1), got "
-                         f"{tuple(pc.shape)}")
+        raise ValueError(
+            f"`{OBS_POINTCLOUD}` must have {config.n_obs_steps} observation steps (dim 1), got {tuple(pc.shape)}"
+        )
     _check_finite(OBS_POINTCLOUD, pc)
     state_ft = config.robot_state_feature
     if state_ft is not None:
         if OBS_STATE not in batch:
-            raise ValueError(f"PocketDP3 was configured with `{OBS_STATE}` {tuple(state_ft.shape)} but the "
-                             f"batch has none, got keys {sorted(batch)}")
+            raise ValueError(
+                f"PocketDP3 was configured with `{OBS_STATE}` {tuple(state_ft.shape)} but the "
+                f"batch has none, got keys {sorted(batch)}"
+            )
         state = batch[OBS_STATE]
         if state.ndim != step_dims + 1 or state.shape[-1] != state_ft.shape[0]:
-            raise ValueError(f"`{OBS_STATE}` must end in dimension {state_ft.shape[0]}, got shape "
-                             f"{tuple(state.shape)}")
+            raise ValueError(f"`{OBS_STATE}` must end in dimension {state_ft.shape[0]}, got shape {tuple(state.shape)}")
         _check_finite(OBS_STATE, state)
 
 
@@ -286,8 +291,7 @@ def check_action(batch: dict[str, Tensor], config: PocketDP3Config) -> None:
     action = batch[ACTION]
     a = config.action_feature.shape[0]
     if action.ndim != 3 or action.shape[1:] != (config.horizon, a):
-        raise ValueError(f"`{ACTION}` must have shape (B, horizon={config.horizon}, A={a}), got "
-                         f"{tuple(action.shape)}")
+        raise ValueError(f"`{ACTION}` must have shape (B, horizon={config.horizon}, A={a}), got {tuple(action.shape)}")
     _check_finite(ACTION, action)
 
 
@@ -355,8 +359,7 @@ class PocketDP3Policy(PreTrainedPolicy):
 
     # ---- Training --------------------------------------------------------------------------------
 
-    def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None
-                ) -> tuple[Tensor, dict]:
+    def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> tuple[Tensor, dict]:
         """Diffusion loss on a batch of pointcloud (B, T, N, C), state (B, T, S), action (B, H, A)."""
         check_observation(batch, self.config, step_dims=2)
         check_action(batch, self.config)
@@ -366,8 +369,9 @@ class PocketDP3Policy(PreTrainedPolicy):
     # ---- Inference -------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                             generator: torch.Generator | None = None) -> Tensor:
+    def predict_action_chunk(
+        self, batch: dict[str, Tensor], noise: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
         """Samples `n_action_steps` normalised actions (B, n_action_steps, A).
 
         With observation queues filled by `select_action` the queued history is used; otherwise the
@@ -380,15 +384,17 @@ class PocketDP3Policy(PreTrainedPolicy):
             check_observation(batch, self.config, step_dims=2)
         model = self.inference_model
         cond = model.encode(batch)
-        actions = model.sample(cond, self.noise_scheduler, self.config.num_inference_steps,
-                               noise=noise, generator=generator)
+        actions = model.sample(
+            cond, self.noise_scheduler, self.config.num_inference_steps, noise=noise, generator=generator
+        )
         start = self.config.n_obs_steps - 1
         # float32 out even under autocast (lerobot-eval with use_amp): envs take numpy float actions.
         return actions[:, start : start + self.config.n_action_steps].float()
 
     @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                      generator: torch.Generator | None = None) -> Tensor:
+    def select_action(
+        self, batch: dict[str, Tensor], noise: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
         """One action (B, A) from a single-step observation: pointcloud (B, N, C), state (B, S).
 
         Keeps the last `n_obs_steps` observations (the first one repeated at the start of an episode)
@@ -425,8 +431,7 @@ class PocketDP3Policy(PreTrainedPolicy):
                 parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})")
             if mismatched:
                 parts.append(f"{len(mismatched)} with other shapes (e.g. {mismatched[:3]})")
-            raise ValueError(f"Checkpoint {model_file} does not fit this PocketDP3 config: "
-                             + "; ".join(parts))
+            raise ValueError(f"Checkpoint {model_file} does not fit this PocketDP3 config: " + "; ".join(parts))
         model.load_state_dict(saved, strict=True)
         return model
 

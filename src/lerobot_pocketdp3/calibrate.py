@@ -33,8 +33,11 @@ def read_realsense_calibration(serial: str, width: int, height: int, fps: int = 
     """Connect the RealSense ``serial`` with depth at ``width`` x ``height``, read its calibration, disconnect."""
     from lerobot_pocketdp3.cameras.realsense import RealSenseCalibratedCamera, RealSenseCalibratedCameraConfig
 
-    cam = RealSenseCalibratedCamera(RealSenseCalibratedCameraConfig(
-        serial_number_or_name=serial, fps=fps, width=width, height=height, use_depth=True))
+    cam = RealSenseCalibratedCamera(
+        RealSenseCalibratedCameraConfig(
+            serial_number_or_name=serial, fps=fps, width=width, height=height, use_depth=True
+        )
+    )
     cam.connect()
     try:
         return cam.calibration
@@ -58,19 +61,25 @@ def calibration_from_args(args: argparse.Namespace) -> CameraCalibration:
         if missing:
             raise ValueError(f"--fx needs {', '.join('--' + m for m in missing)} as well")
         calib = CameraCalibration(
-            intrinsics=CameraIntrinsics(fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, width=args.width,
-                                        height=args.height),
+            intrinsics=CameraIntrinsics(
+                fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, width=args.width, height=args.height
+            ),
             depth_scale=args.depth_scale if args.depth_scale is not None else 1e-3,
-            serial=args.serial or "", model=args.model or "",
+            serial=args.serial or "",
+            model=args.model or "",
         )
     elif args.root is not None and args.depth_key:
         calib = read_dataset_calibration(args.root, args.depth_key)
         if calib is None:
-            raise ValueError(f"{args.root} stores no camera file with {args.depth_key!r}: give its intrinsics "
-                             "with --from-realsense, --camera-file or --fx/--fy/--cx/--cy")
+            raise ValueError(
+                f"{args.root} stores no camera file with {args.depth_key!r}: give its intrinsics "
+                "with --from-realsense, --camera-file or --fx/--fy/--cx/--cy"
+            )
     else:
-        raise ValueError("no intrinsics: give --from-realsense, --camera-file, --fx/--fy/--cx/--cy, or a "
-                         "--root/--depth-key that already holds a camera file")
+        raise ValueError(
+            "no intrinsics: give --from-realsense, --camera-file, --fx/--fy/--cx/--cy, or a "
+            "--root/--depth-key that already holds a camera file"
+        )
     if args.depth_scale is not None and args.fx is None:
         calib = CameraCalibration.from_dict({**calib.to_dict(), "depth_scale": args.depth_scale})
     if (args.pose_position is None) != (args.pose_rotation is None):
@@ -92,12 +101,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-scale", type=float, help="metres per raw depth unit (default 0.001)")
     p.add_argument("--serial", help="the camera's serial number (with --fx ...)")
     p.add_argument("--model", help="the camera's model (with --fx ...)")
-    p.add_argument("--pose-position", type=float, nargs=3, metavar=("X", "Y", "Z"),
-                   help="camera position in the robot base frame, metres")
-    p.add_argument("--pose-rotation", type=float, nargs=9, metavar="R",
-                   help="camera-to-base rotation, 9 values row-major")
-    p.add_argument("--pose-frame", choices=("opencv", "opengl"), default="opencv",
-                   help="camera axes the rotation is written for (default opencv: x right, y down, z forward)")
+    p.add_argument(
+        "--pose-position",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="camera position in the robot base frame, metres",
+    )
+    p.add_argument(
+        "--pose-rotation", type=float, nargs=9, metavar="R", help="camera-to-base rotation, 9 values row-major"
+    )
+    p.add_argument(
+        "--pose-frame",
+        choices=("opencv", "opengl"),
+        default="opencv",
+        help="camera axes the rotation is written for (default opencv: x right, y down, z forward)",
+    )
     p.add_argument("--root", type=Path, help="dataset to write the calibration into")
     p.add_argument("--depth-key", help="its depth feature, e.g. observation.images.top_depth")
     p.add_argument("--out-camera-file", type=Path, help="also (or only) write the camera file here")
@@ -118,8 +137,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"camera file -> {args.out_camera_file}")
         if args.root is not None:
             path = write_dataset_calibration(args.root, args.depth_key, calib)
-            print(f"camera calibration of {args.depth_key} -> {path}" + ("" if calib.has_pose else
-                  " (no pose yet: add --pose-position/--pose-rotation before training)"))
+            print(
+                f"camera calibration of {args.depth_key} -> {path}"
+                + ("" if calib.has_pose else " (no pose yet: add --pose-position/--pose-rotation before training)")
+            )
     except (ValueError, KeyError, FileNotFoundError, ConnectionError, ImportError) as err:
         print(f"calibrate: error: {err}", file=sys.stderr)
         return 2

@@ -505,8 +505,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt as err:
         name = str(err) or "SIGINT"
-        print(f"lerobot-pocketdp3-collect: interrupted by {name}; no partial dataset was left at {args.root}",
-              file=sys.stderr)
+        print(
+            f"lerobot-pocketdp3-collect: interrupted by {name}; no partial dataset was left at {args.root}",
+            file=sys.stderr,
+        )
         return 128 + int(getattr(signal, name, signal.SIGINT))
     print(
         f"{result.task}: {result.episodes} episodes, {result.frames} frames in {result.seconds:.1f} s "

@@ -244,14 +244,18 @@ class PocketDP3Config(PreTrainedConfig):
             raise ValueError(f"`denoiser` must be one of {DENOISERS}, got {self.denoiser=}")
         if self.denoiser == "unet":
             if self.hidden_size is not None:
-                raise ValueError(f"`hidden_size` is not read by the U-Net denoiser (its widths are `unet_down_dims`), "
-                                 f"got {self.hidden_size=}")
+                raise ValueError(
+                    f"`hidden_size` is not read by the U-Net denoiser (its widths are `unet_down_dims`), "
+                    f"got {self.hidden_size=}"
+                )
             self.unet_down_dims = tuple(self.unet_down_dims or UNET_DOWN_DIMS[self.variant])
             self._check_unet()
         else:
             if self.unet_down_dims is not None:
-                raise ValueError(f"`unet_down_dims` is read only with `denoiser='unet'`, got {self.denoiser=}, "
-                                 f"{self.unet_down_dims=}")
+                raise ValueError(
+                    f"`unet_down_dims` is read only with `denoiser='unet'`, got {self.denoiser=}, "
+                    f"{self.unet_down_dims=}"
+                )
             if self.hidden_size is None:
                 table = MLP_HIDDEN_SIZE if self.denoiser == "mlp" else VARIANT_HIDDEN_SIZE
                 self.hidden_size = table[self.variant]
@@ -274,13 +278,14 @@ class PocketDP3Config(PreTrainedConfig):
         for name, value in positive.items():
             if not isinstance(value, int) or value <= 0:
                 raise ValueError(f"`{name}` must be a positive integer, got {name}={value!r}")
-        for name, dims in (("pointnet_hidden_dims", self.pointnet_hidden_dims),
-                           ("state_mlp_dims", self.state_mlp_dims)):
+        for name, dims in (
+            ("pointnet_hidden_dims", self.pointnet_hidden_dims),
+            ("state_mlp_dims", self.state_mlp_dims),
+        ):
             if len(dims) == 0 or any(int(d) <= 0 for d in dims):
                 raise ValueError(f"`{name}` must be a non-empty tuple of positive sizes, got {name}={dims}")
         if self.timestep_embed_dim % 2 != 0:
-            raise ValueError(f"`timestep_embed_dim` must be even (sin and cos halves), got "
-                             f"{self.timestep_embed_dim=}")
+            raise ValueError(f"`timestep_embed_dim` must be even (sin and cos halves), got {self.timestep_embed_dim=}")
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
             raise ValueError(
                 "`n_action_steps` must be at most `horizon - n_obs_steps + 1` (actions are taken from the "
@@ -288,8 +293,10 @@ class PocketDP3Config(PreTrainedConfig):
                 f"{self.n_obs_steps=}"
             )
         if self.num_inference_steps > self.num_train_timesteps:
-            raise ValueError(f"`num_inference_steps` must be at most `num_train_timesteps`, got "
-                             f"{self.num_inference_steps=}, {self.num_train_timesteps=}")
+            raise ValueError(
+                f"`num_inference_steps` must be at most `num_train_timesteps`, got "
+                f"{self.num_inference_steps=}, {self.num_train_timesteps=}"
+            )
         if self.inference_backend not in ("eager", "compile"):
             raise ValueError(f"`inference_backend` must be 'eager' or 'compile', got {self.inference_backend=}")
         if self.prediction_type not in ("sample", "epsilon"):
@@ -297,16 +304,19 @@ class PocketDP3Config(PreTrainedConfig):
         if self.ddim_variant not in ("textbook", "legacy"):
             raise ValueError(f"`ddim_variant` must be 'textbook' or 'legacy', got {self.ddim_variant=}")
         if self.ddim_variant == "legacy" and self.clip_sample and self.clip_sample_range != 1.0:
-            raise ValueError(f"the legacy DDIM step (diffusers 0.11.1) clips to [-1, 1] only, got "
-                             f"{self.clip_sample_range=}")
+            raise ValueError(
+                f"the legacy DDIM step (diffusers 0.11.1) clips to [-1, 1] only, got {self.clip_sample_range=}"
+            )
         if self.beta_schedule not in _SCHEDULE_NAMES:
             raise ValueError(f"`beta_schedule` must be one of {_SCHEDULE_NAMES}, got {self.beta_schedule=}")
         if not 0.0 <= self.ema_max_decay < 1.0 or self.ema_power <= 0:
-            raise ValueError(f"EMA needs 0 <= ema_max_decay < 1 and ema_power > 0, got "
-                             f"{self.ema_max_decay=}, {self.ema_power=}")
+            raise ValueError(
+                f"EMA needs 0 <= ema_max_decay < 1 and ema_power > 0, got {self.ema_max_decay=}, {self.ema_power=}"
+            )
         if not self.optimizer_grad_clip_norm >= 0:  # also refuses NaN
-            raise ValueError(f"`optimizer_grad_clip_norm` must be >= 0 (0 disables clipping), got "
-                             f"{self.optimizer_grad_clip_norm=}")
+            raise ValueError(
+                f"`optimizer_grad_clip_norm` must be >= 0 (0 disables clipping), got {self.optimizer_grad_clip_norm=}"
+            )
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = max(self.horizon - self.n_action_steps - self.n_obs_steps + 1, 0)
         self._check_depth_fields()
@@ -324,8 +334,7 @@ class PocketDP3Config(PreTrainedConfig):
             self.depth_box = tuple(float(v) for v in self.depth_box)
             box_from_values(self.depth_box)
         if self.depth_float_unit not in DEPTH_UNITS:
-            raise ValueError(f"`depth_float_unit` must be one of {sorted(DEPTH_UNITS)}, got "
-                             f"{self.depth_float_unit=}")
+            raise ValueError(f"`depth_float_unit` must be one of {sorted(DEPTH_UNITS)}, got {self.depth_float_unit=}")
         for name in ("depth_n_points", "depth_pixel_stride", "depth_max_points_before_fps", "depth_min_points"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
@@ -387,13 +396,18 @@ class PocketDP3Config(PreTrainedConfig):
                 f"`depth_key={self.depth_key!r}` is not a feature of the dataset, and its point clouds (if any) "
                 f"were not converted from it; the dataset's features are {sorted(features)}"
             )
-        baked = {"depth_box": tuple(source["box"]), "depth_n_points": source["n_points"],
-                 "depth_pixel_stride": source["pixel_stride"],
-                 "depth_max_points_before_fps": source["max_points_before_fps"]}
+        baked = {
+            "depth_box": tuple(source["box"]),
+            "depth_n_points": source["n_points"],
+            "depth_pixel_stride": source["pixel_stride"],
+            "depth_max_points_before_fps": source["max_points_before_fps"],
+        }
         for name, value in baked.items():
             if name == "depth_box" and self.depth_box is not None and tuple(self.depth_box) != value:
-                raise ValueError(f"the dataset's points were made with depth_box={list(value)}, not "
-                                 f"{list(self.depth_box)}: drop --policy.depth_box or convert again")
+                raise ValueError(
+                    f"the dataset's points were made with depth_box={list(value)}, not "
+                    f"{list(self.depth_box)}: drop --policy.depth_box or convert again"
+                )
             setattr(self, name, value)
         if "camera" not in source:  # made with per-frame calibration: the live depth step uses it too
             self.depth_intrinsics_key, self.depth_extrinsics_key = source["intrinsics_key"], source["extrinsics_key"]
@@ -419,8 +433,10 @@ class PocketDP3Config(PreTrainedConfig):
     def _add_depth_pointcloud_feature(self) -> None:
         """With a depth step, the policy reads the point cloud it makes: (depth_n_points, 3), typed STATE."""
         if self.depth_box is None:
-            raise ValueError(f"`depth_key={self.depth_key!r}` needs a workspace crop box in the robot base frame: "
-                             "--policy.depth_box='[x_min, y_min, z_min, x_max, y_max, z_max]' (metres)")
+            raise ValueError(
+                f"`depth_key={self.depth_key!r}` needs a workspace crop box in the robot base frame: "
+                "--policy.depth_box='[x_min, y_min, z_min, x_max, y_max, z_max]' (metres)"
+            )
         if self.depth_camera is None and not self.depth_per_frame:
             raise ValueError(
                 f"`depth_key={self.depth_key!r}` needs the depth camera's calibration: pass "
@@ -430,23 +446,28 @@ class PocketDP3Config(PreTrainedConfig):
             )
         inputs = dict(self.input_features or {})
         if self.depth_key not in inputs:
-            raise ValueError(f"`depth_key={self.depth_key!r}` is not an input feature; the inputs are "
-                             f"{sorted(inputs)}")
+            raise ValueError(f"`depth_key={self.depth_key!r}` is not an input feature; the inputs are {sorted(inputs)}")
         inputs[OBS_POINTCLOUD] = PolicyFeature(type=FeatureType.STATE, shape=(self.depth_n_points, 3))
         self.input_features = inputs
 
     def _check_unet(self) -> None:
         dims = self.unet_down_dims
         if len(dims) < 1 or any(int(d) <= 0 or int(d) % self.unet_n_groups for d in dims):
-            raise ValueError(f"`unet_down_dims` must be positive widths divisible by `unet_n_groups`="
-                             f"{self.unet_n_groups}, got {self.unet_down_dims=}")
+            raise ValueError(
+                f"`unet_down_dims` must be positive widths divisible by `unet_n_groups`="
+                f"{self.unet_n_groups}, got {self.unet_down_dims=}"
+            )
         factor = 2 ** (len(dims) - 1)
         if self.horizon % factor:
-            raise ValueError(f"the U-Net halves the horizon {len(dims) - 1} time(s): `horizon` must be divisible by "
-                             f"{factor}, got {self.horizon=}")
+            raise ValueError(
+                f"the U-Net halves the horizon {len(dims) - 1} time(s): `horizon` must be divisible by "
+                f"{factor}, got {self.horizon=}"
+            )
         if self.unet_kernel_size % 2 == 0 or self.unet_timestep_embed_dim % 2:
-            raise ValueError(f"`unet_kernel_size` must be odd and `unet_timestep_embed_dim` even, got "
-                             f"{self.unet_kernel_size=}, {self.unet_timestep_embed_dim=}")
+            raise ValueError(
+                f"`unet_kernel_size` must be odd and `unet_timestep_embed_dim` even, got "
+                f"{self.unet_kernel_size=}, {self.unet_timestep_embed_dim=}"
+            )
 
     def _save_pretrained(self, save_directory) -> None:
         """Saves `use_amp` as it was asked for: an automatic choice (None) is made again where the checkpoint loads."""
@@ -492,17 +513,20 @@ class PocketDP3Config(PreTrainedConfig):
                 f"a float32 (N, 3) feature `{OBS_POINTCLOUD}`"
             )
         if len(pc.shape) != 2 or pc.shape[-1] < 3:
-            raise ValueError(f"`{OBS_POINTCLOUD}` must have shape (N, C) with C >= 3 (xyz first), got "
-                             f"{tuple(pc.shape)}")
+            raise ValueError(
+                f"`{OBS_POINTCLOUD}` must have shape (N, C) with C >= 3 (xyz first), got {tuple(pc.shape)}"
+            )
         if self.use_pc_color and pc.shape[-1] == 3:
-            raise ValueError(f"`use_pc_color=True` needs extra channels after xyz in `{OBS_POINTCLOUD}`, "
-                             f"got shape {tuple(pc.shape)}")
+            raise ValueError(
+                f"`use_pc_color=True` needs extra channels after xyz in `{OBS_POINTCLOUD}`, got shape {tuple(pc.shape)}"
+            )
         if pc.type is not FeatureType.STATE:
-            raise ValueError(f"`{OBS_POINTCLOUD}` must be typed STATE so that it is normalised per axis, "
-                             f"got {pc.type}")
+            raise ValueError(f"`{OBS_POINTCLOUD}` must be typed STATE so that it is normalised per axis, got {pc.type}")
         if self.action_feature is None:
-            raise ValueError(f"PocketDP3 needs an `{ACTION}` output feature, got output features "
-                             f"{sorted(self.output_features or {})}")
+            raise ValueError(
+                f"PocketDP3 needs an `{ACTION}` output feature, got output features "
+                f"{sorted(self.output_features or {})}"
+            )
         if len(self.action_feature.shape) != 1:
             raise ValueError(f"`{ACTION}` must be a vector (A,), got shape {tuple(self.action_feature.shape)}")
         state = (self.input_features or {}).get(OBS_STATE)

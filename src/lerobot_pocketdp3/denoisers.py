@@ -59,12 +59,14 @@ class FiLMMLPBlock(nn.Module):
 class VanillaMLPDenoiser(nn.Module):
     """Vanilla-MLP: (B, H, A), (B,), (B, G) -> (B, H, A); see the module docstring."""
 
-    def __init__(self, action_dim: int, cond_dim: int, hidden_size: int, num_blocks: int, mlp_ratio: int,
-                 timestep_embed_dim: int):
+    def __init__(
+        self, action_dim: int, cond_dim: int, hidden_size: int, num_blocks: int, mlp_ratio: int, timestep_embed_dim: int
+    ):
         super().__init__()
         self.timestep_embed_dim = timestep_embed_dim
         self.timestep_mlp = nn.Sequential(
-            nn.Linear(timestep_embed_dim, 4 * timestep_embed_dim), nn.SiLU(),
+            nn.Linear(timestep_embed_dim, 4 * timestep_embed_dim),
+            nn.SiLU(),
             nn.Linear(4 * timestep_embed_dim, timestep_embed_dim),
         )
         self.timestep_proj = nn.Linear(timestep_embed_dim, hidden_size)
@@ -131,12 +133,20 @@ class ConditionalUNet1D(nn.Module):
     observation condition. The horizon must be divisible by 2 ** (levels - 1).
     """
 
-    def __init__(self, action_dim: int, cond_dim: int, down_dims: tuple[int, ...], kernel_size: int,
-                 n_groups: int, timestep_embed_dim: int):
+    def __init__(
+        self,
+        action_dim: int,
+        cond_dim: int,
+        down_dims: tuple[int, ...],
+        kernel_size: int,
+        n_groups: int,
+        timestep_embed_dim: int,
+    ):
         super().__init__()
         self.timestep_embed_dim = timestep_embed_dim
         self.timestep_mlp = nn.Sequential(
-            nn.Linear(timestep_embed_dim, 4 * timestep_embed_dim), nn.Mish(),
+            nn.Linear(timestep_embed_dim, 4 * timestep_embed_dim),
+            nn.Mish(),
             nn.Linear(4 * timestep_embed_dim, timestep_embed_dim),
         )
         block_cond = timestep_embed_dim + cond_dim
@@ -156,8 +166,9 @@ class ConditionalUNet1D(nn.Module):
         for c_in, c_out in reversed(levels[1:]):  # one upsampling per downsampling; level 0's skip is unused
             upsample = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
             self.up.append(nn.ModuleList([block(2 * c_out, c_in), block(c_in, c_in), upsample]))
-        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
-                                   nn.Conv1d(down_dims[0], action_dim, 1))
+        self.final = nn.Sequential(
+            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups), nn.Conv1d(down_dims[0], action_dim, 1)
+        )
 
     def forward(self, sample: Tensor, timesteps: Tensor, global_cond: Tensor) -> Tensor:
         t = self.timestep_mlp(_timestep_features(timesteps, self.timestep_embed_dim))

@@ -82,8 +82,9 @@ def parse_train_log(path: str | Path) -> list[EvalPoint]:
             if start is not None:
                 minutes = max((at - start).total_seconds() - eval_seconds, 0.0) / 60
             eval_seconds += float(info.get("eval_s", 0.0))
-            points.append(EvalPoint(step, float(info.get("pc_success", math.nan)),
-                                    int(info.get("n_episodes", 0)), minutes))
+            points.append(
+                EvalPoint(step, float(info.get("pc_success", math.nan)), int(info.get("n_episodes", 0)), minutes)
+            )
             pending = None
     return points
 
@@ -174,8 +175,10 @@ def sr5(points: list[EvalPoint], k: int = 5, min_evaluations: int = SR5_MIN_EVAL
     if not rates:
         raise ValueError("SR5 needs at least one evaluation; the log holds none (was --env_eval_freq set?)")
     if len(rates) < min_evaluations:
-        raise ValueError(f"SR5 is taken over at least {min_evaluations} evaluations, got {len(rates)} "
-                         "(evaluate more often: --env_eval_freq <= steps / 5)")
+        raise ValueError(
+            f"SR5 is taken over at least {min_evaluations} evaluations, got {len(rates)} "
+            "(evaluate more often: --env_eval_freq <= steps / 5)"
+        )
     return sum(rates[:k]) / len(rates[:k])
 
 
@@ -192,8 +195,7 @@ def plot_success(points: list[EvalPoint], out: str | Path, title: str = "") -> P
     import matplotlib.pyplot as plt
 
     with_minutes = all(p.train_minutes is not None for p in points)
-    fig, axes = plt.subplots(1, 2 if with_minutes else 1, figsize=(9 if with_minutes else 5, 3.4),
-                             squeeze=False)
+    fig, axes = plt.subplots(1, 2 if with_minutes else 1, figsize=(9 if with_minutes else 5, 3.4), squeeze=False)
     steps = [p.step for p in points]
     rates = [p.success for p in points]
     ax = axes[0][0]
@@ -218,8 +220,9 @@ def plot_success(points: list[EvalPoint], out: str | Path, title: str = "") -> P
     return out
 
 
-def report(log: Path, final_eval: Path | None = None, final_seed: int | None = None,
-           final_env: str | None = None) -> dict:
+def report(
+    log: Path, final_eval: Path | None = None, final_seed: int | None = None, final_env: str | None = None
+) -> dict:
     """SR5, the curve and the final success, each with the scenes it was measured on."""
     points = parse_train_log(log)
     result: dict = {"evaluations": [asdict(p) for p in points]}
@@ -264,8 +267,10 @@ def main(argv: list[str] | None = None) -> None:
     if "sr5" in result:
         n = result["sr5_evaluations"]
         if result["sr5"] is None:
-            print(f"SR5: not reported, {n} scored evaluation(s); it is taken over at least {SR5_MIN_EVALUATIONS} "
-                  "(evaluate more often: --env_eval_freq <= steps / 5)")
+            print(
+                f"SR5: not reported, {n} scored evaluation(s); it is taken over at least {SR5_MIN_EVALUATIONS} "
+                "(evaluate more often: --env_eval_freq <= steps / 5)"
+            )
         else:
             print(f"SR5 (mean of the 5 best of {n} evaluations): {result['sr5']:.1f}%")
         print(f"  scenes of each evaluation during training: {result['training_eval_scenes']['description']}")

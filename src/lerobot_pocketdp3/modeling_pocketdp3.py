@@ -153,9 +153,13 @@ class PointCloudEncoder(nn.Module):
                     holds = x.view(-1, width)[rows] == maxima[cloud]  # (k, C'): the row holds the channel's maximum
                     row, channel = (holds & pos[cloud]).nonzero(as_tuple=True)
                     # the first tied point, as torch.max picks it (ties are common under bf16 autocast)
-                    slot = torch.zeros(bc * width, dtype=torch.long).scatter_reduce_(
-                        0, cloud[row] * width + channel, row + found, reduce="amin", include_self=False
-                    ).view(bc, width)
+                    slot = (
+                        torch.zeros(bc * width, dtype=torch.long)
+                        .scatter_reduce_(
+                            0, cloud[row] * width + channel, row + found, reduce="amin", include_self=False
+                        )
+                        .view(bc, width)
+                    )
                 else:  # NaN or inf features: torch.max's arg-max, which carries them into the loss as the dense path
                     pos = ~(maxima <= 0)
                     _, indices = torch.max(x, dim=1)  # (bc, C')
@@ -209,7 +213,9 @@ class ObservationEncoder(nn.Module):
         super().__init__()
         self.point_channels = config.point_channels
         self.pointcloud = PointCloudEncoder(
-            self.point_channels, config.pointnet_hidden_dims, config.encoder_output_dim,
+            self.point_channels,
+            config.pointnet_hidden_dims,
+            config.encoder_output_dim,
             winners_backward=config.pointnet_winners_backward,
         )
         state_ft = config.robot_state_feature
@@ -219,8 +225,10 @@ class ObservationEncoder(nn.Module):
 
     def forward(self, pointcloud: Tensor, state: Tensor | None) -> Tensor:
         b, t = pointcloud.shape[:2]
-        steps = self.encode_steps(einops.rearrange(pointcloud, "b t n c -> (b t) n c"),
-                                  einops.rearrange(state, "b t s -> (b t) s") if self.state is not None else None)
+        steps = self.encode_steps(
+            einops.rearrange(pointcloud, "b t n c -> (b t) n c"),
+            einops.rearrange(state, "b t s -> (b t) s") if self.state is not None else None,
+        )
         return einops.rearrange(steps, "(b t) d -> b (t d)", b=b, t=t)
 
     def encode_steps(self, pointcloud: Tensor, state: Tensor | None) -> Tensor:
@@ -282,14 +290,11 @@ class DiffusionMixer(nn.Module):
         super().__init__()
         d = config.hidden_size
         self.timestep_embed_dim = config.timestep_embed_dim
-        self.timestep_mlp = _mlp(config.timestep_embed_dim, 4 * config.timestep_embed_dim,
-                                 config.timestep_embed_dim)
+        self.timestep_mlp = _mlp(config.timestep_embed_dim, 4 * config.timestep_embed_dim, config.timestep_embed_dim)
         self.timestep_proj = nn.Linear(config.timestep_embed_dim, d)
         self.cond_proj = nn.Linear(cond_dim, d)
         self.input_proj = nn.Linear(action_dim, d)
-        self.blocks = nn.ModuleList(
-            [MixerBlock(config.horizon, d, config.mlp_ratio) for _ in range(config.num_blocks)]
-        )
+        self.blocks = nn.ModuleList([MixerBlock(config.horizon, d, config.mlp_ratio) for _ in range(config.num_blocks)])
         self.output_proj = nn.Linear(d, action_dim)
         self._embeddings: dict[tuple, Tensor] = {}  # inference: sinusoidal embeddings of fixed timesteps
 
@@ -372,10 +377,17 @@ def make_denoiser(config: PocketDP3Config, action_dim: int, cond_dim: int) -> nn
     from .denoisers import ConditionalUNet1D, VanillaMLPDenoiser
 
     if config.denoiser == "mlp":
-        return VanillaMLPDenoiser(action_dim, cond_dim, config.hidden_size, config.num_blocks, config.mlp_ratio,
-                                  config.timestep_embed_dim)
-    return ConditionalUNet1D(action_dim, cond_dim, config.unet_down_dims, config.unet_kernel_size,
-                             config.unet_n_groups, config.unet_timestep_embed_dim)
+        return VanillaMLPDenoiser(
+            action_dim, cond_dim, config.hidden_size, config.num_blocks, config.mlp_ratio, config.timestep_embed_dim
+        )
+    return ConditionalUNet1D(
+        action_dim,
+        cond_dim,
+        config.unet_down_dims,
+        config.unet_kernel_size,
+        config.unet_n_groups,
+        config.unet_timestep_embed_dim,
+    )
 
 
 DDIM_VARIANTS = ("textbook", "legacy")
@@ -394,12 +406,13 @@ class DDIMStep:
     (tests/test_ddim_variants.py pins it against a transcription of that step). `pred` and `sample` are (B, H, A).
     """
 
-    def __init__(self, scheduler: DDIMScheduler, timestep: int, num_inference_steps: int,
-                 variant: str = "textbook"):
+    def __init__(self, scheduler: DDIMScheduler, timestep: int, num_inference_steps: int, variant: str = "textbook"):
         cfg = scheduler.config
         if cfg.thresholding or cfg.prediction_type not in ("sample", "epsilon"):
-            raise ValueError(f"DDIMStep covers prediction_type 'sample' or 'epsilon' without thresholding, got "
-                             f"{cfg.prediction_type=}, {cfg.thresholding=}")
+            raise ValueError(
+                f"DDIMStep covers prediction_type 'sample' or 'epsilon' without thresholding, got "
+                f"{cfg.prediction_type=}, {cfg.thresholding=}"
+            )
         if variant not in DDIM_VARIANTS:
             raise ValueError(f"DDIM variant must be one of {DDIM_VARIANTS}, got {variant!r}")
         if variant == "legacy" and cfg.clip_sample and cfg.clip_sample_range != 1.0:
@@ -459,8 +472,9 @@ class PocketDP3Model(nn.Module):
         """pointcloud (B, T, N, C), state (B, T, S) -> condition (B, G)."""
         return self.obs_encoder(batch[OBS_POINTCLOUD], batch.get(OBS_STATE))
 
-    def compute_loss(self, batch: dict[str, Tensor], scheduler: DDIMScheduler,
-                     generator: torch.Generator | None = None) -> Tensor:
+    def compute_loss(
+        self, batch: dict[str, Tensor], scheduler: DDIMScheduler, generator: torch.Generator | None = None
+    ) -> Tensor:
         """Diffusion loss on a training batch with `action` (B, H, A); masked by `action_is_pad` (B, H)."""
         actions = batch[ACTION]
         b = actions.shape[0]
@@ -470,10 +484,12 @@ class PocketDP3Model(nn.Module):
         # the effective batch. One process (world 1) draws its own batch only.
         rank, world = distributed_rank_and_world()
         mine = slice(rank * b, (rank + 1) * b)
-        noise = torch.randn((world * b, *actions.shape[1:]), device=actions.device, dtype=actions.dtype,
-                            generator=generator)[mine]
-        timesteps = torch.randint(0, scheduler.config.num_train_timesteps, (world * b,), device=actions.device,
-                                  generator=generator)[mine]
+        noise = torch.randn(
+            (world * b, *actions.shape[1:]), device=actions.device, dtype=actions.dtype, generator=generator
+        )[mine]
+        timesteps = torch.randint(
+            0, scheduler.config.num_train_timesteps, (world * b,), device=actions.device, generator=generator
+        )[mine]
         noisy = scheduler.add_noise(actions, noise, timesteps)
         pred = self.mixer(noisy, timesteps, cond)
         target = actions if self.config.prediction_type == "sample" else noise
@@ -484,9 +500,15 @@ class PocketDP3Model(nn.Module):
         return loss.mean()
 
     @torch.inference_mode()
-    def sample(self, cond: Tensor, scheduler: DDIMScheduler, num_inference_steps: int,
-               noise: Tensor | None = None, generator: torch.Generator | None = None,
-               ddim_variant: str = "textbook") -> Tensor:
+    def sample(
+        self,
+        cond: Tensor,
+        scheduler: DDIMScheduler,
+        num_inference_steps: int,
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        ddim_variant: str = "textbook",
+    ) -> Tensor:
         """DDIM sampling of an action chunk (the step of `ddim_variant`): condition (B, G) -> normalised actions
         (B, H, A)."""
         b = cond.shape[0]
@@ -495,8 +517,7 @@ class PocketDP3Model(nn.Module):
             x = torch.randn(shape, device=cond.device, dtype=cond.dtype, generator=generator)
         else:
             if tuple(noise.shape) != shape:
-                raise ValueError(f"`noise` must have shape {shape} (B, horizon, action dim), got "
-                                 f"{tuple(noise.shape)}")
+                raise ValueError(f"`noise` must have shape {shape} (B, horizon, action dim), got {tuple(noise.shape)}")
             x = noise.to(device=cond.device, dtype=cond.dtype)
         return self.denoise_from(cond, x, ddim_steps(scheduler, num_inference_steps, ddim_variant))
 
@@ -521,8 +542,9 @@ class PocketDP3Model(nn.Module):
         """One observation step's part of the condition: pointcloud (B, N, C), state (B, S) -> (B, D)."""
         return self.obs_encoder.encode_steps(pointcloud, state)
 
-    def act_with_history(self, history: Tensor, pointcloud: Tensor, state: Tensor | None, noise: Tensor,
-                         steps: list[DDIMStep]) -> tuple[Tensor, Tensor]:
+    def act_with_history(
+        self, history: Tensor, pointcloud: Tensor, state: Tensor | None, noise: Tensor, steps: list[DDIMStep]
+    ) -> tuple[Tensor, Tensor]:
         """The chunk step of a running episode, whose earlier steps were encoded as they arrived: their features
         history (B, (T-1) * D), the newest step pointcloud (B, N, C), state (B, S), noise (B, H, A) -> normalised
         actions (B, H, A) and the newest step's feature (B, D), for the next chunks. The same condition as `act` on
@@ -544,12 +566,15 @@ def _check_finite(name: str, value: Tensor) -> None:
     """Raises on NaN or inf. On a GPU this reads one value back to the host: a sync, so not on every step."""
     if not torch.isfinite(value).all():
         bad = (~torch.isfinite(value)).sum().item()
-        raise ValueError(f"`{name}` contains {bad} NaN or inf value(s) (shape {tuple(value.shape)}); "
-                         "clean or drop those frames (the dataset's recording or the sensor produced them)")
+        raise ValueError(
+            f"`{name}` contains {bad} NaN or inf value(s) (shape {tuple(value.shape)}); "
+            "clean or drop those frames (the dataset's recording or the sensor produced them)"
+        )
 
 
-def check_observation(batch: dict[str, Tensor], config: PocketDP3Config, step_dims: int,
-                      check_finite: bool = True) -> None:
+def check_observation(
+    batch: dict[str, Tensor], config: PocketDP3Config, step_dims: int, check_finite: bool = True
+) -> None:
     """Checks the policy inputs. `step_dims` is 1 for (B, ...) single-step inputs, 2 for (B, T, ...).
 
     Shapes are checked on the host (no sync); `check_finite` adds the NaN/inf check, which syncs on a GPU.
@@ -563,8 +588,9 @@ def check_observation(batch: dict[str, Tensor], config: PocketDP3Config, step_di
     channels = config.pointcloud_feature.shape[-1]
     if pc.ndim != step_dims + 2 or pc.shape[-1] != channels or pc.shape[-2] < 1:
         lead = "(B, N, C)" if step_dims == 1 else "(B, T, N, C)"
-        raise ValueError(f"`{OBS_POINTCLOUD}` must have shape {lead} with C={channels} and N >= 1, got "
-                         f"{tuple(pc.shape)}")
+        raise ValueError(
+            f"`{OBS_POINTCLOUD}` must have shape {lead} with C={channels} and N >= 1, got {tuple(pc.shape)}"
+        )
     n_points = config.pointcloud_feature.shape[0]
     if pc.shape[-2] != n_points:
         raise ValueError(
@@ -573,19 +599,21 @@ def check_observation(batch: dict[str, Tensor], config: PocketDP3Config, step_di
             "lerobot_pocketdp3.pointcloud.sample_fixed_size (or the env's n_points)"
         )
     if step_dims == 2 and pc.shape[1] != config.n_obs_steps:
-        raise ValueError(f"`{OBS_POINTCLOUD}` must have {config.n_obs_steps} observation steps (dim 1), got "
-                         f"{tuple(pc.shape)}")
+        raise ValueError(
+            f"`{OBS_POINTCLOUD}` must have {config.n_obs_steps} observation steps (dim 1), got {tuple(pc.shape)}"
+        )
     if check_finite:
         _check_finite(OBS_POINTCLOUD, pc)
     state_ft = config.robot_state_feature
     if state_ft is not None:
         if OBS_STATE not in batch:
-            raise ValueError(f"PocketDP3 was configured with `{OBS_STATE}` {tuple(state_ft.shape)} but the "
-                             f"batch has none, got keys {sorted(batch)}")
+            raise ValueError(
+                f"PocketDP3 was configured with `{OBS_STATE}` {tuple(state_ft.shape)} but the "
+                f"batch has none, got keys {sorted(batch)}"
+            )
         state = batch[OBS_STATE]
         if state.ndim != step_dims + 1 or state.shape[-1] != state_ft.shape[0]:
-            raise ValueError(f"`{OBS_STATE}` must end in dimension {state_ft.shape[0]}, got shape "
-                             f"{tuple(state.shape)}")
+            raise ValueError(f"`{OBS_STATE}` must end in dimension {state_ft.shape[0]}, got shape {tuple(state.shape)}")
         if check_finite:
             _check_finite(OBS_STATE, state)
 
@@ -597,8 +625,7 @@ def check_action(batch: dict[str, Tensor], config: PocketDP3Config, check_finite
     action = batch[ACTION]
     a = config.action_feature.shape[0]
     if action.ndim != 3 or action.shape[1:] != (config.horizon, a):
-        raise ValueError(f"`{ACTION}` must have shape (B, horizon={config.horizon}, A={a}), got "
-                         f"{tuple(action.shape)}")
+        raise ValueError(f"`{ACTION}` must have shape (B, horizon={config.horizon}, A={a}), got {tuple(action.shape)}")
     if check_finite:
         _check_finite(ACTION, action)
 
@@ -701,12 +728,12 @@ class PocketDP3Policy(PreTrainedPolicy):
 
     # ---- Training --------------------------------------------------------------------------------
 
-    def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None
-                ) -> tuple[Tensor, dict]:
+    def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> tuple[Tensor, dict]:
         """Diffusion loss on a batch of pointcloud (B, T, N, C), state (B, T, S), action (B, H, A)."""
         # NaN/inf checks sync a GPU with the host: only the first batches, unless `check_finite_every_step`.
-        check_finite = (self.config.check_finite_every_step
-                        or self._checked_training_batches < FINITE_CHECK_TRAINING_BATCHES)
+        check_finite = (
+            self.config.check_finite_every_step or self._checked_training_batches < FINITE_CHECK_TRAINING_BATCHES
+        )
         check_observation(batch, self.config, step_dims=2, check_finite=check_finite)
         check_action(batch, self.config, check_finite=check_finite)
         self._checked_training_batches += int(check_finite)
@@ -742,8 +769,9 @@ class PocketDP3Policy(PreTrainedPolicy):
         return ddim_steps(self.noise_scheduler, self.config.num_inference_steps, self.config.ddim_variant)
 
     @torch.inference_mode()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                             generator: torch.Generator | None = None) -> Tensor:
+    def predict_action_chunk(
+        self, batch: dict[str, Tensor], noise: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
         """Samples `n_action_steps` normalised actions (B, n_action_steps, A).
 
         With an observation history filled by `select_action` the history is used; otherwise the
@@ -756,12 +784,19 @@ class PocketDP3Policy(PreTrainedPolicy):
         model = self.inference_model
         if self.config.inference_backend == "compile":
             noise = self._initial_noise(batch[OBS_POINTCLOUD], noise, generator)
-            actions = self._run_compiled(model, "act", batch[OBS_POINTCLOUD], batch.get(OBS_STATE), noise,
-                                         self._ddim_steps())
+            actions = self._run_compiled(
+                model, "act", batch[OBS_POINTCLOUD], batch.get(OBS_STATE), noise, self._ddim_steps()
+            )
         else:
             cond = model.encode(batch)
-            actions = model.sample(cond, self.noise_scheduler, self.config.num_inference_steps,
-                                   noise=noise, generator=generator, ddim_variant=self.config.ddim_variant)
+            actions = model.sample(
+                cond,
+                self.noise_scheduler,
+                self.config.num_inference_steps,
+                noise=noise,
+                generator=generator,
+                ddim_variant=self.config.ddim_variant,
+            )
         return self._executed_part(actions)
 
     def _executed_part(self, actions: Tensor) -> Tensor:
@@ -784,8 +819,9 @@ class PocketDP3Policy(PreTrainedPolicy):
             steps = self._ddim_steps()
             if earlier:
                 history = torch.cat([f.feature for f in earlier], dim=-1)  # (B, (T-1) * D)
-                actions, newest.feature = self._run_compiled(model, "act_with_history", history, newest.pointcloud,
-                                                             newest.state, noise, steps)
+                actions, newest.feature = self._run_compiled(
+                    model, "act_with_history", history, newest.pointcloud, newest.state, noise, steps
+                )
             else:  # n_obs_steps == 1
                 state = newest.state.unsqueeze(1) if newest.state is not None else None
                 actions = self._run_compiled(model, "act", newest.pointcloud.unsqueeze(1), state, noise, steps)
@@ -793,8 +829,14 @@ class PocketDP3Policy(PreTrainedPolicy):
             if newest.feature is None:
                 newest.feature = model.encode_frame(newest.pointcloud, newest.state)
             cond = torch.cat([f.feature for f in frames], dim=-1)  # (B, T * D)
-            actions = model.sample(cond, self.noise_scheduler, self.config.num_inference_steps,
-                                   noise=noise, generator=generator, ddim_variant=self.config.ddim_variant)
+            actions = model.sample(
+                cond,
+                self.noise_scheduler,
+                self.config.num_inference_steps,
+                noise=noise,
+                generator=generator,
+                ddim_variant=self.config.ddim_variant,
+            )
         return self._executed_part(actions)
 
     @torch.inference_mode()
@@ -828,19 +870,23 @@ class PocketDP3Policy(PreTrainedPolicy):
         weight freezing, which would make them constants, is not used)."""
         compiled = self._compiled.get((id(model), name))
         if compiled is None:
-            compiled = self._compiled[(id(model), name)] = torch.compile(getattr(model, name), dynamic=False,
-                                                                         options={"cpp_wrapper": True})
+            compiled = self._compiled[(id(model), name)] = torch.compile(
+                getattr(model, name), dynamic=False, options={"cpp_wrapper": True}
+            )
         try:
             return compiled(*args)
         except torch._dynamo.exc.BackendCompilerFailed as e:  # e.g. no C++ compiler on a CPU, no Triton on a GPU
             device = args[0].device.type
-            raise RuntimeError(f"inference_backend='compile' could not compile for {device} "
-                               f"({type(e.inner_exception).__name__}: {e.inner_exception}); it needs a C++ compiler "
-                               "on a CPU or Triton on a GPU. Use --policy.inference_backend=eager instead.") from e
+            raise RuntimeError(
+                f"inference_backend='compile' could not compile for {device} "
+                f"({type(e.inner_exception).__name__}: {e.inner_exception}); it needs a C++ compiler "
+                "on a CPU or Triton on a GPU. Use --policy.inference_backend=eager instead."
+            ) from e
 
     @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                      generator: torch.Generator | None = None) -> Tensor:
+    def select_action(
+        self, batch: dict[str, Tensor], noise: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
         """One action (B, A) from a single-step observation: pointcloud (B, N, C), state (B, S).
 
         Keeps the last `n_obs_steps` observations (the first one repeated at the start of an episode)
@@ -897,8 +943,11 @@ def _checkpoint_misfit(saved: dict[str, tuple], expected: dict[str, tuple]) -> t
     (which no loading can accept); ("", False) when they fit."""
     missing = sorted(set(expected) - set(saved))
     unexpected = sorted(set(saved) - set(expected))
-    mismatched = [f"{k}: checkpoint {saved[k]} vs config {expected[k]}" for k in sorted(set(saved) & set(expected))
-                  if saved[k] != expected[k]]
+    mismatched = [
+        f"{k}: checkpoint {saved[k]} vs config {expected[k]}"
+        for k in sorted(set(saved) & set(expected))
+        if saved[k] != expected[k]
+    ]
     parts = []
     if missing:
         parts.append(f"{len(missing)} missing (e.g. {missing[:3]})")

@@ -179,25 +179,29 @@ class DepthToPointCloudStep(ObservationProcessorStep):
         return [self.depth_key, *((self.intrinsics_key, self.extrinsics_key) if self.per_frame else ())]
 
     def get_config(self) -> dict[str, Any]:
-        return {
-            "depth_key": self.depth_key,
-            "camera": self.camera,
-            "box": list(self.box),
-            "n_points": self.n_points,
-            "pixel_stride": self.pixel_stride,
-            "max_points_before_fps": self.max_points_before_fps,
-            "float_unit": self.float_unit,
-            "min_points": self.min_points,
-            "keep_depth": self.keep_depth,
-        } | (  # per-frame calibration only: a camera-file step saves what it always saved
+        return (
             {
-                "intrinsics_key": self.intrinsics_key,
-                "extrinsics_key": self.extrinsics_key,
-                "depth_scale": self.depth_scale,
+                "depth_key": self.depth_key,
+                "camera": self.camera,
+                "box": list(self.box),
+                "n_points": self.n_points,
+                "pixel_stride": self.pixel_stride,
+                "max_points_before_fps": self.max_points_before_fps,
+                "float_unit": self.float_unit,
+                "min_points": self.min_points,
+                "keep_depth": self.keep_depth,
             }
-            if self.per_frame
-            else {}
-        ) | ({"fps_search_height": self.fps_search_height} if self.fps_search_height is not None else {})
+            | (  # per-frame calibration only: a camera-file step saves what it always saved
+                {
+                    "intrinsics_key": self.intrinsics_key,
+                    "extrinsics_key": self.extrinsics_key,
+                    "depth_scale": self.depth_scale,
+                }
+                if self.per_frame
+                else {}
+            )
+            | ({"fps_search_height": self.fps_search_height} if self.fps_search_height is not None else {})
+        )
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]

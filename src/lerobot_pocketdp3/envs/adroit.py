@@ -256,11 +256,18 @@ class AdroitPointCloudEnv(PointCloudSimEnv):
         require_gymnasium_robotics()
         self.task = self.row.name
         self.task_description = f"adroit-{self.row.name}"
-        self._setup(n_points=n_points, image_size=image_size,
-                    episode_length=self.row.episode_length if episode_length is None else episode_length,
-                    use_pixels=use_pixels, fast_render=fast_render, render_mode=render_mode,
-                    scene_stream=scene_stream, state_dim=STATE_DIM, action_dim=self.row.action_dim,
-                    scene_round=scene_round)
+        self._setup(
+            n_points=n_points,
+            image_size=image_size,
+            episode_length=self.row.episode_length if episode_length is None else episode_length,
+            use_pixels=use_pixels,
+            fast_render=fast_render,
+            render_mode=render_mode,
+            scene_stream=scene_stream,
+            state_dim=STATE_DIM,
+            action_dim=self.row.action_dim,
+            scene_round=scene_round,
+        )
 
     def _make_sim(self) -> _AdroitSimulation:
         return _AdroitSimulation(self.row, self.n_points, self.image_size, self.fast_render)
@@ -304,8 +311,11 @@ class AdroitPointCloudEnv(PointCloudSimEnv):
         truncated = self._steps >= self.episode_length
         self._needs_reset = truncated
         # Scored at the end of the episode, from the goal tests of its last `final_steps` env steps.
-        info = {"is_success": truncated and len(self._recent_goals) == rule.final_steps and all(self._recent_goals),
-                "goal_achieved": goal, "success_steps": self._success_steps}
+        info = {
+            "is_success": truncated and len(self._recent_goals) == rule.final_steps and all(self._recent_goals),
+            "goal_achieved": goal,
+            "success_steps": self._success_steps,
+        }
         if truncated:
             info["final_goal_fraction"] = sum(self._recent_goals) / rule.final_steps
         return self._observe(), reward, False, truncated, info

@@ -39,9 +39,20 @@ class PointCloudSimEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"]}
 
-    def _setup(self, *, n_points: int, image_size: int, episode_length: int, use_pixels: bool, fast_render: bool,
-               render_mode: str | None, scene_stream: SceneStream, state_dim: int, action_dim: int,
-               scene_round: int = 0) -> None:
+    def _setup(
+        self,
+        *,
+        n_points: int,
+        image_size: int,
+        episode_length: int,
+        use_pixels: bool,
+        fast_render: bool,
+        render_mode: str | None,
+        scene_stream: SceneStream,
+        state_dim: int,
+        action_dim: int,
+        scene_round: int = 0,
+    ) -> None:
         """Checks the common arguments and sets the attributes, spaces and episode state every suite's env has."""
         scene_seed(0, scene_stream, scene_round)  # validates the stream name and the round
         for name, value in (("n_points", n_points), ("image_size", image_size)):
@@ -97,8 +108,9 @@ class PointCloudSimEnv(gym.Env):
             raise RuntimeError(f"{self.task_description}: call reset() before step() (and after an episode ends)")
         act = np.asarray(action, dtype=np.float64).reshape(-1)
         if act.shape != (self.action_dim,):
-            raise ValueError(f"{self.task_description}: action must have shape ({self.action_dim},), got "
-                             f"{np.shape(action)}{hint}")
+            raise ValueError(
+                f"{self.task_description}: action must have shape ({self.action_dim},), got {np.shape(action)}{hint}"
+            )
         if not np.all(np.isfinite(act)):
             raise ValueError(f"action must be finite, got {act.tolist()}")
         return np.clip(act, -1.0, 1.0)

@@ -123,8 +123,15 @@ def _rendering_error(err: BaseException) -> RenderingUnavailableError:
 class _Simulation:
     """The MetaWorld env, its renderer and the point-cloud stages; built once per env, lazily."""
 
-    def __init__(self, row: MetaWorldTask, n_points: int, image_size: int, use_pixels: bool, fast_render: bool,
-                 depth_size: tuple[int, int] | None = None) -> None:
+    def __init__(
+        self,
+        row: MetaWorldTask,
+        n_points: int,
+        image_size: int,
+        use_pixels: bool,
+        fast_render: bool,
+        depth_size: tuple[int, int] | None = None,
+    ) -> None:
         require_metaworld()
         try:
             import mujoco
@@ -254,9 +261,18 @@ class MetaWorldPointCloudEnv(PointCloudSimEnv):
         self.row = get_task(task)
         self.task = self.row.name
         self.task_description = self.row.name
-        self._setup(n_points=n_points, image_size=image_size, episode_length=episode_length, use_pixels=use_pixels,
-                    fast_render=fast_render, render_mode=render_mode, scene_stream=scene_stream,
-                    state_dim=STATE_DIM, action_dim=ACTION_DIM, scene_round=scene_round)
+        self._setup(
+            n_points=n_points,
+            image_size=image_size,
+            episode_length=episode_length,
+            use_pixels=use_pixels,
+            fast_render=fast_render,
+            render_mode=render_mode,
+            scene_stream=scene_stream,
+            state_dim=STATE_DIM,
+            action_dim=ACTION_DIM,
+            scene_round=scene_round,
+        )
         self.terminate_on_success = terminate_on_success
         self.use_depth = use_depth
         self.depth_size = (depth_height, depth_width) if use_depth else None
@@ -265,13 +281,15 @@ class MetaWorldPointCloudEnv(PointCloudSimEnv):
         if use_depth:  # the depth frame in place of the point cloud
             obs = dict(self.observation_space.spaces)
             del obs["pointcloud"]
-            obs = {"agent_pos": obs.pop("agent_pos"),
-                   "depth": spaces.Box(0.0, np.inf, shape=(depth_height, depth_width, 1), dtype=np.float32), **obs}
+            obs = {
+                "agent_pos": obs.pop("agent_pos"),
+                "depth": spaces.Box(0.0, np.inf, shape=(depth_height, depth_width, 1), dtype=np.float32),
+                **obs,
+            }
             self.observation_space = spaces.Dict(obs)
 
     def _make_sim(self) -> _Simulation:
-        return _Simulation(self.row, self.n_points, self.image_size, self.use_pixels, self.fast_render,
-                           self.depth_size)
+        return _Simulation(self.row, self.n_points, self.image_size, self.use_pixels, self.fast_render, self.depth_size)
 
     def _observe(self) -> dict[str, np.ndarray]:
         sim = self._ensure_sim()
@@ -302,8 +320,10 @@ class MetaWorldPointCloudEnv(PointCloudSimEnv):
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         act = self._checked_action(
-            action, hint=f": a policy trained on a dataset whose action dimension is not {ACTION_DIM} cannot act in "
-            "this env; train on demos collected from it (lerobot-pocketdp3-collect)")
+            action,
+            hint=f": a policy trained on a dataset whose action dimension is not {ACTION_DIM} cannot act in "
+            "this env; train on demos collected from it (lerobot-pocketdp3-collect)",
+        )
         raw_obs, reward, _, _, mw_info = self._sim.env.step(act)
         self._raw_obs = raw_obs
         self._steps += 1
