@@ -26,9 +26,9 @@ test: venv
 # evaluation and lerobot-eval (MetaWorld, Adroit, depth).
 OLDEST_VENV ?= .venv-oldest
 OLDEST_LEROBOT ?= lerobot==0.6.1
-CORE_TESTS ?= tests/test_config.py tests/test_modeling.py tests/test_processor_and_hub.py tests/test_train_cli.py \
-	tests/test_metaworld_env.py tests/test_adroit_env.py tests/test_lerobot_releases.py tests/test_eval_metaworld.py \
-	tests/test_depth_metaworld.py
+CORE_TESTS ?= tests/test_configuration.py tests/test_modeling.py tests/test_processor.py tests/test_compat.py \
+	tests/integration/test_train_cli.py tests/envs/test_metaworld.py tests/envs/test_adroit.py \
+	tests/envs/test_metaworld_eval.py tests/envs/test_metaworld_depth.py
 test-oldest:
 	@tools/bootstrap_venv.sh $(OLDEST_VENV) "$(OLDEST_LEROBOT)"
 	$(OLDEST_VENV)/bin/python -m pytest -q $(CORE_TESTS)
@@ -49,7 +49,8 @@ bench-success: venv
 	$(BIN)/python -m benchmarks.plot_success
 
 lint: venv
-	$(BIN)/ruff check src tests benchmarks examples
+	$(BIN)/ruff check src tests benchmarks examples tools
+	$(BIN)/ruff format --check src tests benchmarks examples tools
 
 clean-demo:
 	rm -rf $(OUT)

@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 import torch
 
-from conftest import make_batch, make_config
+from fixtures.configs import make_batch, make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 
 

@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from depth_scene import BOX, H, W, calibration, depth_raw
+from fixtures.depth_scene import BOX, KEY, H, W, calibration, depth_raw, record_dataset
 from lerobot_pocketdp3.camera import write_dataset_calibration
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
 from lerobot_pocketdp3.convert import DEPTH_SOURCE_INFO_KEY
 from lerobot_pocketdp3.convert import main as convert_main
-from test_realsense_camera import KEY, record_dataset
 
 pytestmark = pytest.mark.slow
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import make_batch, make_config
+from fixtures.configs import make_batch, make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import DDIMStep, PocketDP3Policy, ddim_steps, make_noise_scheduler
 
 

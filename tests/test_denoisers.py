@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from conftest import make_batch, make_config
+from fixtures.configs import make_batch, make_config
 from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
 from lerobot_pocketdp3.denoisers import ConditionalUNet1D, VanillaMLPDenoiser
 from lerobot_pocketdp3.modeling_pocketdp3 import DiffusionMixer, PocketDP3Policy, count_parameters

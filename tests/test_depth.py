@@ -10,7 +10,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.processor import PolicyProcessorPipeline
 
-from depth_scene import BLOCK_HALF, BLOCK_TOP, BOX, H, W, calibration, depth_metres, depth_raw
+from fixtures.depth_scene import BLOCK_HALF, BLOCK_TOP, BOX, H, W, calibration, depth_metres, depth_raw
 from lerobot_pocketdp3.camera import CameraCalibration, read_dataset_calibration
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
 from lerobot_pocketdp3.depth import DepthToPointCloud, box_from_values

@@ -20,7 +20,7 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from depth_scene import BLOCK_HALF, BLOCK_TOP, BOX, ROT_OPENCV, depth_metres, depth_raw
+from fixtures.depth_scene import BLOCK_HALF, BLOCK_TOP, BOX, ROT_OPENCV, depth_metres, depth_raw
 from lerobot_pocketdp3.camera import (
     CameraCalibration,
     dataset_frame_calibration_keys,

@@ -7,9 +7,9 @@ import torch
 from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from conftest import make_config
+from fixtures.configs import make_config
+from fixtures.synthetic import assert_fast_reader_in_worker, write_synthetic_dataset
 from lerobot_pocketdp3 import fast_loading
-from synthetic import assert_fast_reader_in_worker, write_synthetic_dataset
 
 DELTAS = {
     "observation.pointcloud": [-0.1, 0.0],

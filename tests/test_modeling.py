@@ -5,7 +5,7 @@ import copy
 import pytest
 import torch
 
-from conftest import METAWORLD_SHAPES, make_batch, make_config
+from fixtures.configs import METAWORLD_SHAPES, make_batch, make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters, sinusoidal_embedding
 
 # The official network's parameter counts with MetaWorld shapes (paper: 0.53M / 1.73M; NOTES.md).

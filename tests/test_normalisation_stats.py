@@ -9,7 +9,7 @@ import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 
-from conftest import make_batch, make_config
+from fixtures.configs import make_batch, make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 from lerobot_pocketdp3.processor_pocketdp3 import UnsetStatsStep, make_pocketdp3_pre_post_processors
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from depth_scene import BOX, calibration, depth_raw
+from fixtures.depth_scene import BOX, calibration, depth_raw
 from lerobot_pocketdp3.depth import DepthToPointCloud, box_from_values
 from lerobot_pocketdp3.pointcloud import (
     CameraIntrinsics,

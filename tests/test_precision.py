@@ -12,7 +12,7 @@ import sys
 import pytest
 import torch
 
-from conftest import make_config
+from fixtures.configs import make_config
 from lerobot_pocketdp3 import precision
 from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
 

@@ -4,15 +4,8 @@ For the same weights (loaded through the key map), the reference and lerobot_poc
 observation condition, the same denoiser output and the same sampled action chunk for the same noise.
 """
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
-
-from conftest import make_batch, make_config
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for benchmarks/
 
 from benchmarks.reference_pocketdp3 import (  # noqa: E402
     ReferencePocketDP3,
@@ -20,6 +13,7 @@ from benchmarks.reference_pocketdp3 import (  # noqa: E402
     reference_from_policy,
     spec_from_config,
 )
+from fixtures.configs import make_batch, make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy  # noqa: E402
 from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors  # noqa: E402
 

@@ -26,9 +26,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from fixtures.synthetic import write_synthetic_dataset
 from lerobot_pocketdp3.compat import tracker_flags
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, training_noise_seed
-from synthetic import write_synthetic_dataset
 
 BIN = Path(sys.executable).parent
 N = 3  # resume at step N of a 2N-step run

@@ -4,7 +4,7 @@ import pytest
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim import AdamWConfig
 
-from conftest import make_config
+from fixtures.configs import make_config
 from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
 
 

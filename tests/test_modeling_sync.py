@@ -13,7 +13,7 @@ import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from conftest import make_batch, make_config
+from fixtures.configs import make_batch, make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import FINITE_CHECK_TRAINING_BATCHES, PocketDP3Policy
 
 SYNC = "aten._local_scalar_dense"

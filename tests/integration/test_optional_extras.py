@@ -33,7 +33,7 @@ assert "metaworld_pointcloud" in EnvConfig.get_known_choices()
 for step in ("pocketdp3_depth_to_pointcloud", "pocketdp3_pointcloud_batch"):
     ProcessorStepRegistry.get(step)
 
-from depth_scene import BOX, calibration, depth_raw
+from fixtures.depth_scene import BOX, calibration, depth_raw
 from lerobot_pocketdp3.depth import DepthToPointCloud, box_from_values
 assert DepthToPointCloud(calibration(), box_from_values(BOX))(depth_raw()).shape == (512, 3)
 
@@ -49,7 +49,10 @@ print("OK")
 
 
 def test_plugin_works_without_simulators_and_names_the_extra():
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")]),
+    }
     result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.strip().endswith("OK")

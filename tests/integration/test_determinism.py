@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from lerobot.policies.factory import make_pre_post_processors
 
-from conftest import make_config
+from fixtures.configs import make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
 

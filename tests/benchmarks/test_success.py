@@ -9,7 +9,7 @@ import pytest
 
 from benchmarks.success import _steps_for, seconds_per_step
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize(

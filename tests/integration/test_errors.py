@@ -7,10 +7,10 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from conftest import make_batch, make_config
+from fixtures.configs import make_batch, make_config
+from fixtures.synthetic import synthetic_features
 from lerobot_pocketdp3.envs import MetaWorldPointCloudEnv, MetaWorldPointCloudEnvConfig
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
-from synthetic import synthetic_features
 
 
 def test_dataset_without_a_point_cloud_says_how_to_make_one(tmp_path):

@@ -1,7 +1,7 @@
 """The calibrated RealSense camera, its calibration in the dataset, and the calibrate CLI.
 
 The RealSense SDK cannot be exercised here (no camera, no driver): ``pyrealsense2`` is replaced by
-``tests/fake_pyrealsense2.py`` and LeRobot's "is pyrealsense2 installed" check is patched out. Everything
+``tests/fixtures/fake_pyrealsense2.py`` and LeRobot's "is pyrealsense2 installed" check is patched out. Everything
 else is real: LeRobot's camera factory, its RealSenseCamera read thread, LeRobotDataset's writer and its depth
 video encoder, and the reader that decodes the depth back. The camera patches nothing in LeRobot: its
 calibration reaches the dataset through the camera file it writes on connect or through per-frame keys.
@@ -16,21 +16,19 @@ import draccus
 import numpy as np
 import pytest
 
-from depth_scene import BLOCK_TOP, BOX, CAM_POS, ROT_OPENCV, H, W, calibration
+from fixtures.depth_scene import BLOCK_TOP, BOX, CAM_POS, KEY, ROT_OPENCV, H, W, calibration, record_dataset
 from lerobot_pocketdp3.calibrate import main as calibrate_main
 from lerobot_pocketdp3.camera import CameraCalibration, read_dataset_calibration
 from lerobot_pocketdp3.cameras import RealSenseCalibratedCamera, RealSenseCalibratedCameraConfig
 from lerobot_pocketdp3.cameras.realsense import rotate_intrinsics
 from lerobot_pocketdp3.depth import DepthToPointCloud, FrameCalibratedDepthToPointCloud, box_from_values
 
-KEY = "observation.images.top_depth"
-
 
 @pytest.fixture
 def fake_rs(monkeypatch):
     from lerobot.cameras.realsense import camera_realsense
 
-    import fake_pyrealsense2
+    from fixtures import fake_pyrealsense2
 
     mod = fake_pyrealsense2.as_module()
     fake_pyrealsense2.DEVICE.depth_scale = 1e-3
@@ -69,35 +67,6 @@ def test_selectable_in_robot_cameras():
     assert cfg.cameras["top"].name == "top"
     with pytest.raises(ValueError, match="set use_depth: true"):
         RealSenseCalibratedCameraConfig(serial_number_or_name="1", use_depth=False)
-
-
-def record_dataset(root, n_frames: int, depth_source, tasks=("look",), extra_features=None, extra_values=None):
-    """A LeRobotDataset with lerobot-record's features for a robot with one depth camera (an episode a task);
-    ``extra_features`` / ``extra_values()`` add features and their values to every frame."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
-
-    obs_hw = {"shoulder.pos": float, "elbow.pos": float, "top_depth": (H, W, 1)}
-    features = {
-        **hw_to_dataset_features({"shoulder.pos": float, "elbow.pos": float}, "action"),
-        **hw_to_dataset_features(obs_hw, "observation"),
-        **(extra_features or {}),
-    }
-    ds = LeRobotDataset.create(repo_id="local/rs", fps=30, features=features, root=root, use_videos=True)
-    for e, task in enumerate(tasks):
-        for t in range(n_frames - e):
-            values = {"shoulder.pos": 0.1 * t, "elbow.pos": -0.1 * t + e, "top_depth": depth_source()}
-            ds.add_frame(
-                {
-                    **build_dataset_frame(features, values, "observation"),
-                    **build_dataset_frame(features, values, "action"),
-                    **(extra_values() if extra_values else {}),
-                    "task": task,
-                }
-            )
-        ds.save_episode()
-    ds.finalize()
-    return ds
 
 
 def test_importing_the_camera_patches_no_lerobot_class():
@@ -196,7 +165,7 @@ def test_rotated_camera_intrinsics_project_consistently():
 
 @pytest.mark.slow
 def test_calibrate_cli_writes_intrinsics_and_pose_into_a_dataset(fake_rs, tmp_path, capsys):
-    from depth_scene import depth_raw
+    from fixtures.depth_scene import depth_raw
 
     root = tmp_path / "plain"
     record_dataset(root, 2, depth_raw)  # LeRobot's own RealSense camera: no calibration stored

@@ -161,7 +161,7 @@ def test_lerobot_train_on_the_fly_then_lerobot_eval_on_raw_depth(recorded, tmp_p
     rollout = _run(
         [
             sys.executable,
-            str(Path(__file__).parents[1] / "examples" / "robot_rollout.py"),
+            str(Path(__file__).parents[2] / "examples" / "robot_rollout.py"),
             "--policy",
             str(ckpt),
             "--dry-run-root",

@@ -5,19 +5,13 @@ the lean DDIM step is diffusers' step, and the batched-modulation sampler gives 
 the fused back-projection + crop gives today's points.
 """
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-from conftest import make_batch, make_config
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for benchmarks/
-
 from benchmarks.baseline import modeling_pocketdp3_today as today  # noqa: E402
 from benchmarks.baseline import pointcloud_today  # noqa: E402
+from fixtures.configs import make_batch, make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, ddim_steps, make_noise_scheduler  # noqa: E402
 from lerobot_pocketdp3.pointcloud import CameraIntrinsics, CameraPose, CropBox, PointCloudPipeline  # noqa: E402
 

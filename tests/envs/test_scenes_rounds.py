@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fixtures.synthetic import write_synthetic_dataset
 from lerobot_pocketdp3.compat import policy_observation, tracker_flags
 from lerobot_pocketdp3.envs.metaworld import MetaWorldPointCloudEnvConfig
-from synthetic import write_synthetic_dataset
 
 TASK = "reach-v3"  # MetaWorld randomises the goal (and the puck) per scene
 N_EPISODES = 3

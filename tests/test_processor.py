@@ -7,7 +7,7 @@ import pytest
 import torch
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-from conftest import make_batch, make_config
+from fixtures.configs import make_batch, make_config
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
 

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from fixtures.synthetic import write_synthetic_dataset
 from lerobot_pocketdp3 import fast_loading
-from synthetic import write_synthetic_dataset
 
-HERE = Path(__file__).parent
+FIXTURES = Path(__file__).parents[1] / "fixtures"
 SAVE_EPISODE = "lerobot.datasets.lerobot_dataset.LeRobotDataset.save_episode"
 
 
@@ -55,7 +55,7 @@ def probe() -> dict:
     )
     modules = ALWAYS_CHECKED + [m for m in listing.stdout.split() if m not in ALWAYS_CHECKED]
     result = subprocess.run(
-        [sys.executable, str(HERE / "import_probe.py"), *modules],
+        [sys.executable, str(FIXTURES / "import_probe.py"), *modules],
         capture_output=True,
         text=True,
         env=_clean_env(),
@@ -160,7 +160,7 @@ def test_lerobot_train_keeps_lerobots_reader_unless_it_trains_pocketdp3(tmp_path
         f"--output_dir={tmp_path / 'run'}",
     ]
     result = subprocess.run(
-        [sys.executable, str(HERE / "train_probe.py"), *args],
+        [sys.executable, str(FIXTURES / "train_probe.py"), *args],
         capture_output=True,
         text=True,
         env=_clean_env(),

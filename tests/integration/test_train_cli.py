@@ -11,12 +11,12 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
+from fixtures.synthetic import write_synthetic_dataset
 from lerobot_pocketdp3.compat import tracker_flags
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
-from synthetic import write_synthetic_dataset
 
 BIN = Path(sys.executable).parent
-STUB = Path(__file__).parent / "hub_stub"
+STUB = Path(__file__).parents[1] / "fixtures" / "hub_stub"
 
 
 def _env(**extra) -> dict:
