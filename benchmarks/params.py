@@ -47,7 +47,7 @@ def main() -> None:
         parts = {
             "point encoder": count_params(policy.model.obs_encoder.pointcloud),
             "state encoder": count_params(policy.model.obs_encoder.state),
-            "mixer": count_params(policy.model.mixer),
+            "mixer": count_params(policy.model.denoiser),
         }
         data[f"pocketdp3_{variant}"] = {"params": n, "parts": parts}
         ref = ReferencePocketDP3(spec_from_config(policy.config))

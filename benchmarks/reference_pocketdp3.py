@@ -358,14 +358,14 @@ def key_map(num_blocks: int, n_pointnet_layers: int = 3, n_state_layers: int = 2
     m["obs_encoder.pointcloud.projection.1"] = "obs_encoder.extractor.final_projection.1"
     for i in range(2 * n_state_layers - 1):
         m[f"obs_encoder.state.mlp.{i}"] = f"obs_encoder.state_mlp.{i}"
-    m["mixer.timestep_mlp.0"] = "model.time_embed.1"  # index 0 there is the sinusoidal embedding
-    m["mixer.timestep_mlp.2"] = "model.time_embed.3"
-    m["mixer.timestep_proj"] = "model.time_proj"
-    m["mixer.cond_proj"] = "model.global_cond_proj"
-    m["mixer.input_proj"] = "model.input_proj"
-    m["mixer.output_proj"] = "model.output_proj"
+    m["denoiser.timestep_mlp.0"] = "model.time_embed.1"  # index 0 there is the sinusoidal embedding
+    m["denoiser.timestep_mlp.2"] = "model.time_embed.3"
+    m["denoiser.timestep_proj"] = "model.time_proj"
+    m["denoiser.cond_proj"] = "model.global_cond_proj"
+    m["denoiser.input_proj"] = "model.input_proj"
+    m["denoiser.output_proj"] = "model.output_proj"
     for b in range(num_blocks):
-        ours, ref = f"mixer.blocks.{b}", f"model.blocks.{b}"
+        ours, ref = f"denoiser.blocks.{b}", f"model.blocks.{b}"
         m[f"{ours}.norm_temporal"] = f"{ref}.norm1"
         m[f"{ours}.norm_channel"] = f"{ref}.norm2"
         for j in (0, 2):

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from conftest import make_batch, make_config
-from lerobot_pocketdp3.modeling_pocketdp3 import DDIMStep, PocketDP3Policy, ddim_steps, make_noise_scheduler
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+from lerobot_pocketdp3.network.sampler import DDIMStep, ddim_steps, make_noise_scheduler
 
 
 def timesteps_0_11_1(num_train_timesteps: int, num_inference_steps: int, steps_offset: int) -> list[int]:
@@ -85,7 +86,7 @@ def test_the_policy_samples_with_the_configured_variant():
     x = noise
     scheduler = policy.noise_scheduler
     for t in timesteps_0_11_1(100, 5, 0):
-        pred = model.mixer(x, torch.full((2,), t), cond)
+        pred = model.denoiser(x, torch.full((2,), t), cond)
         x = step_0_11_1(scheduler, 5, pred, t, x)
     start = policy.config.n_obs_steps - 1
     torch.testing.assert_close(legacy, x[:, start : start + policy.config.n_action_steps], atol=1e-5, rtol=1e-5)

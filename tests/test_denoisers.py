@@ -5,8 +5,9 @@ import torch
 
 from conftest import make_batch, make_config
 from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
-from lerobot_pocketdp3.denoisers import ConditionalUNet1D, VanillaMLPDenoiser
-from lerobot_pocketdp3.modeling_pocketdp3 import DiffusionMixer, PocketDP3Policy, count_parameters
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters
+from lerobot_pocketdp3.network.ablations import ConditionalUNet1D, VanillaMLPDenoiser
+from lerobot_pocketdp3.network.mixer import DiffusionMixer
 
 ADROIT_SHAPES = {"n_points": 512, "state_dim": 24, "action_dim": 26}  # the shapes of the paper's counts (door)
 # Paper, Tab. "Ablation on design choices": PocketDP3 1.73M, Vanilla-MLP 1.73M, Vanilla-UNet 1.85M (base budget).
@@ -23,7 +24,7 @@ DENOISER_CLASS = {"mixer": DiffusionMixer, "mlp": VanillaMLPDenoiser, "unet": Co
 @pytest.mark.parametrize(("denoiser", "variant"), sorted(PINNED_ADROIT_PARAMS))
 def test_parameter_counts_match_the_paper_budget(denoiser, variant):
     policy = PocketDP3Policy(make_config(**ADROIT_SHAPES, denoiser=denoiser, variant=variant))
-    assert isinstance(policy.model.mixer, DENOISER_CLASS[denoiser])
+    assert isinstance(policy.model.denoiser, DENOISER_CLASS[denoiser])
     assert count_parameters(policy) == PINNED_ADROIT_PARAMS[(denoiser, variant)]
 
 

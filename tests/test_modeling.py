@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from conftest import METAWORLD_SHAPES, make_batch, make_config
-from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters, sinusoidal_embedding
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters
+from lerobot_pocketdp3.network.layers import sinusoidal_embedding
 
 # The official network's parameter counts with MetaWorld shapes (paper: 0.53M / 1.73M; NOTES.md).
 PINNED_PARAMS = {"tiny": 523_972, "base": 1_728_900}

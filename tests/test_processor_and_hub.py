@@ -124,7 +124,7 @@ def test_strict_false_loads_the_weights_that_fit(tmp_path, caplog, change, key):
     with caplog.at_level("WARNING"):
         loaded = PocketDP3Policy.from_pretrained(tmp_path / "ckpt", config=make_config(**change), strict=False)
     assert any("does not fit this PocketDP3 config" in r.getMessage() and key in r.getMessage() for r in caplog.records)
-    name = "model.mixer.output_proj.weight"
+    name = "model.denoiser.output_proj.weight"
     torch.testing.assert_close(loaded.state_dict()[name], saved.state_dict()[name], rtol=0, atol=0)
 
 

@@ -72,7 +72,7 @@ def test_same_condition_and_same_denoiser_output(variant):
         sample = torch.randn(3, policy.config.horizon, 4, generator=g)
         timesteps = torch.tensor([0, 37, 99])
         torch.testing.assert_close(
-            ref.model(sample, timesteps, global_cond=cond), policy.ema.mixer(sample, timesteps, cond), **TOL
+            ref.model(sample, timesteps, global_cond=cond), policy.ema.denoiser(sample, timesteps, cond), **TOL
         )
 
 

@@ -14,7 +14,8 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from conftest import make_batch, make_config
-from lerobot_pocketdp3.modeling_pocketdp3 import FINITE_CHECK_TRAINING_BATCHES, PocketDP3Policy
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+from lerobot_pocketdp3.network.checks import FINITE_CHECK_TRAINING_BATCHES
 
 SYNC = "aten._local_scalar_dense"
 

@@ -27,7 +27,8 @@ import torch
 from safetensors.torch import load_file
 
 from lerobot_pocketdp3.compat import tracker_flags
-from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, training_noise_seed
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+from lerobot_pocketdp3.network.sampler import training_noise_seed
 from synthetic import write_synthetic_dataset
 
 BIN = Path(sys.executable).parent
@@ -126,8 +127,8 @@ def test_resume_ends_where_the_uninterrupted_run_ends(full_run, data):
     assert all(resumed[s] == full_curve[s] for s in resumed), (resumed, full_curve)
     # ... and the step-N state really differs from step 2N (the comparison can fail).
     assert not torch.equal(
-        _tensors(full / "checkpoints" / f"{N:06d}")["model/model.mixer.output_proj.weight"],
-        ta["model/model.mixer.output_proj.weight"],
+        _tensors(full / "checkpoints" / f"{N:06d}")["model/model.denoiser.output_proj.weight"],
+        ta["model/model.denoiser.output_proj.weight"],
     )
 
 

@@ -18,7 +18,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository r
 
 from benchmarks.baseline import modeling_pocketdp3_today as today  # noqa: E402
 from benchmarks.baseline import pointcloud_today  # noqa: E402
-from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, ddim_steps, make_noise_scheduler  # noqa: E402
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy  # noqa: E402
+from lerobot_pocketdp3.network.sampler import ddim_steps, make_noise_scheduler  # noqa: E402
 from lerobot_pocketdp3.pointcloud import CameraIntrinsics, CameraPose, CropBox, PointCloudPipeline  # noqa: E402
 
 

@@ -18,7 +18,8 @@ VARIANT_HIDDEN_SIZE: dict[str, int] = {"tiny": 64, "base": 128}
 
 DENOISERS = ("mixer", "mlp", "unet")
 # The ablation denoisers sized to each variant's parameter budget (paper, Tab. "Ablation on design choices": base
-# only; counts with Adroit shapes in lerobot_pocketdp3.denoisers). Vanilla-MLP: hidden size; Vanilla-UNet: widths.
+# only; counts with Adroit shapes in lerobot_pocketdp3.network.ablations). Vanilla-MLP: hidden size; Vanilla-UNet:
+# widths.
 MLP_HIDDEN_SIZE: dict[str, int] = {"tiny": 99, "base": 197}
 UNET_DOWN_DIMS: dict[str, tuple[int, ...]] = {"tiny": (16, 32, 64), "base": (32, 64, 128)}
 
@@ -65,7 +66,7 @@ class PocketDP3Config(PreTrainedConfig):
         denoiser: "mixer" (the Diffusion Mixer, PocketDP3 itself), or one of the paper's ablation denoisers at the
             same parameter budget: "mlp" (Vanilla-MLP: channel MLPs with FiLM, no residuals, no temporal mixing)
             or "unet" (Vanilla-UNet: DP3's conditional 1-D U-Net with narrower channels). See
-            `lerobot_pocketdp3.denoisers`.
+            `lerobot_pocketdp3.network.ablations`.
         hidden_size: Width of the denoiser's tokens ("mixer" and "mlp"). None takes it from `variant` (and, for
             "mlp", from the parameter budget of `variant`). Must stay None with "unet".
         num_blocks: Number of DiM blocks (K in the paper); of FiLM blocks with "mlp"; not read by "unet".

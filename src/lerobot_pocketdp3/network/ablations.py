@@ -1,6 +1,6 @@
 """The paper's ablation denoisers (Tab. "Ablation on design choices"), selectable with ``--policy.denoiser``.
 
-Both take the same inputs as the Diffusion Mixer and sit behind the same observation encoder:
+Both take the same inputs as the Diffusion Mixer (:mod:`.mixer`) and sit behind the same observation encoder:
 noisy action chunk (B, H, A), diffusion timestep (B,), observation condition (B, G) -> prediction (B, H, A).
 
 * :class:`VanillaMLPDenoiser` (``denoiser="mlp"``): the paper's "pure MLP architecture with FiLM-based
@@ -26,14 +26,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
-__all__ = ["ConditionalUNet1D", "VanillaMLPDenoiser"]
-
-
-def _timestep_features(timesteps: Tensor, dim: int) -> Tensor:
-    from .modeling_pocketdp3 import sinusoidal_embedding
-
-    return sinusoidal_embedding(timesteps, dim)
-
+from .layers import TokenDenoiser, mlp, sinusoidal_embedding
 
 # --------------------------------------------------------------------------------------------------
 # Vanilla-MLP
@@ -46,9 +39,7 @@ class FiLMMLPBlock(nn.Module):
     def __init__(self, hidden_size: int, mlp_ratio: int):
         super().__init__()
         self.norm = nn.LayerNorm(hidden_size)
-        self.mlp = nn.Sequential(
-            nn.Linear(hidden_size, hidden_size * mlp_ratio), nn.SiLU(), nn.Linear(hidden_size * mlp_ratio, hidden_size)
-        )
+        self.mlp = mlp(hidden_size, hidden_size * mlp_ratio, hidden_size)
         self.film = nn.Linear(hidden_size, 2 * hidden_size)
 
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
@@ -56,32 +47,21 @@ class FiLMMLPBlock(nn.Module):
         return self.mlp(self.norm(x)) * (1 + scale) + shift
 
 
-class VanillaMLPDenoiser(nn.Module):
-    """Vanilla-MLP: (B, H, A), (B,), (B, G) -> (B, H, A); see the module docstring."""
+class VanillaMLPDenoiser(TokenDenoiser):
+    """Vanilla-MLP: (B, H, A), (B,), (B, G) -> (B, H, A); the token denoiser of :class:`~.layers.TokenDenoiser`
+    (the Diffusion Mixer's condition, input and output) with `num_blocks` :class:`FiLMMLPBlock` blocks."""
 
     def __init__(
         self, action_dim: int, cond_dim: int, hidden_size: int, num_blocks: int, mlp_ratio: int, timestep_embed_dim: int
     ):
-        super().__init__()
-        self.timestep_embed_dim = timestep_embed_dim
-        self.timestep_mlp = nn.Sequential(
-            nn.Linear(timestep_embed_dim, 4 * timestep_embed_dim),
-            nn.SiLU(),
-            nn.Linear(4 * timestep_embed_dim, timestep_embed_dim),
+        super().__init__(
+            action_dim,
+            cond_dim,
+            hidden_size,
+            timestep_embed_dim,
+            num_blocks,
+            lambda: FiLMMLPBlock(hidden_size, mlp_ratio),
         )
-        self.timestep_proj = nn.Linear(timestep_embed_dim, hidden_size)
-        self.cond_proj = nn.Linear(cond_dim, hidden_size)
-        self.input_proj = nn.Linear(action_dim, hidden_size)
-        self.blocks = nn.ModuleList([FiLMMLPBlock(hidden_size, mlp_ratio) for _ in range(num_blocks)])
-        self.output_proj = nn.Linear(hidden_size, action_dim)
-
-    def forward(self, sample: Tensor, timesteps: Tensor, global_cond: Tensor) -> Tensor:
-        t = self.timestep_mlp(_timestep_features(timesteps, self.timestep_embed_dim))
-        c = self.timestep_proj(t) + self.cond_proj(global_cond)  # (B, D)
-        x = self.input_proj(sample)  # (B, H, D)
-        for block in self.blocks:
-            x = block(x, c)
-        return self.output_proj(x)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -171,7 +151,7 @@ class ConditionalUNet1D(nn.Module):
         )
 
     def forward(self, sample: Tensor, timesteps: Tensor, global_cond: Tensor) -> Tensor:
-        t = self.timestep_mlp(_timestep_features(timesteps, self.timestep_embed_dim))
+        t = self.timestep_mlp(sinusoidal_embedding(timesteps, self.timestep_embed_dim))
         cond = torch.cat([t, global_cond], dim=-1)  # (B, E + G)
         x = einops.rearrange(sample, "b h a -> b a h")
         skips = []

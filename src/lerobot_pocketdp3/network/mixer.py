@@ -1,0 +1,79 @@
+"""The Diffusion Mixer (DiM): the denoiser of PocketDP3.
+
+noisy action chunk (B, H, A), timestep (B,), observation condition (B, G) -> prediction (B, H, A).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from ..configuration_pocketdp3 import PocketDP3Config
+from .layers import TokenDenoiser, mlp, sinusoidal_embedding
+
+
+class MixerBlock(nn.Module):
+    """DiM block: temporal mixing, channel mixing, then gated FiLM modulation by the condition.
+
+    x (B, H, D), c (B, D) -> (B, H, D)
+    """
+
+    def __init__(self, horizon: int, hidden_size: int, mlp_ratio: int):
+        super().__init__()
+        self.norm_temporal = nn.LayerNorm(hidden_size)
+        self.temporal_mlp = mlp(horizon, horizon * mlp_ratio, horizon)
+        self.norm_channel = nn.LayerNorm(hidden_size)
+        self.channel_mlp = mlp(hidden_size, hidden_size * mlp_ratio, hidden_size)
+        self.modulation = mlp(hidden_size, hidden_size * mlp_ratio, 3 * hidden_size)
+
+    def forward(self, x: Tensor, c: Tensor) -> Tensor:
+        return self.mix(x, self.modulation(c).unsqueeze(1))
+
+    def mix(self, x: Tensor, modulation: Tensor) -> Tensor:
+        """x (B, H, D), the condition's modulation (B, 1, 3D) -> (B, H, D)."""
+        x = x + self.temporal_mlp(self.norm_temporal(x).transpose(1, 2)).transpose(1, 2)
+        x = x + self.channel_mlp(self.norm_channel(x))
+        gate, scale, shift = modulation.chunk(3, dim=-1)  # 3 x (B, 1, D)
+        return x + gate * (x * (1 + scale) + shift)
+
+
+class DiffusionMixer(TokenDenoiser):
+    """The Diffusion Mixer: noisy action chunk (B, H, A), timestep (B,), condition (B, G) -> prediction (B, H, A).
+
+    The token denoiser of :class:`~.layers.TokenDenoiser` with `config.num_blocks` :class:`MixerBlock` blocks of
+    width `config.hidden_size`; at inference the blocks' modulations of a whole DDIM run are computed at once
+    (`modulations`, then `denoise` per step).
+    """
+
+    def __init__(self, config: PocketDP3Config, action_dim: int, cond_dim: int):
+        super().__init__(
+            action_dim,
+            cond_dim,
+            config.hidden_size,
+            config.timestep_embed_dim,
+            config.num_blocks,
+            lambda: MixerBlock(config.horizon, config.hidden_size, config.mlp_ratio),
+        )
+        self._embeddings: dict[tuple, Tensor] = {}  # inference: sinusoidal embeddings of fixed timesteps
+
+    def modulations(self, timesteps: tuple[int, ...], global_cond: Tensor) -> list[Tensor]:
+        """Inference: the blocks' modulations for S fixed timesteps at once, S ints, (B, G) -> K x (S, B, 1, 3D).
+
+        The condition depends on the timestep and the observation only, so a whole DDIM run needs one
+        timestep MLP, one condition projection and one modulation MLP per block, batched over the steps. The
+        timesteps' sinusoidal embeddings (constants) are computed once per device.
+        """
+        key = (timesteps, global_cond.device)
+        if key not in self._embeddings:
+            t = torch.tensor(timesteps, device=global_cond.device)
+            self._embeddings[key] = sinusoidal_embedding(t, self.timestep_embed_dim)  # (S, E)
+        t = self.timestep_proj(self.timestep_mlp(self._embeddings[key]))
+        c = t[:, None] + self.cond_proj(global_cond)[None]  # (S, B, D)
+        return [block.modulation(c).unsqueeze(2) for block in self.blocks]
+
+    def denoise(self, sample: Tensor, modulations: list[Tensor]) -> Tensor:
+        """Inference: forward() with the blocks' modulations given, (B, H, A), K x (B, 1, 3D) -> (B, H, A)."""
+        x = self.input_proj(sample)  # (B, H, D)
+        for block, modulation in zip(self.blocks, modulations, strict=True):
+            x = block.mix(x, modulation)
+        return self.output_proj(x)
