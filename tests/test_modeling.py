@@ -139,8 +139,8 @@ def test_select_action_uses_queues_like_lerobots_diffusion_policy():
     torch.testing.assert_close(torch.stack(actions, dim=1), expected)
     # A new chunk is sampled only once the queue runs empty.
     calls = []
-    orig = policy.inference_model.sample
-    policy.inference_model.sample = lambda *a, **k: calls.append(1) or orig(*a, **k)
+    orig = policy.inference_model.denoise_from
+    policy.inference_model.denoise_from = lambda *a, **k: calls.append(1) or orig(*a, **k)
     policy.select_action(obs)
     assert calls == [1]
     for _ in range(cfg.n_action_steps - 1):

@@ -84,11 +84,15 @@ class ChunkSampler:
         else:
             frames = list(self.frames)
             newest, earlier = frames[-1], frames[:-1]
-            # At an episode's first chunk the earlier frames are the newest one repeated: encoded here, and once
-            # more in the chunk step (one extra point-cloud pass per episode, for one compiled program fewer).
+            # At an episode's first chunk the earlier frames are the newest one repeated, so it is encoded here.
+            # Eager, its feature is reused; compiled, the chunk step's program encodes it once more (one extra
+            # point-cloud pass per episode, for one compiled program fewer).
             self._encode(model, earlier)
             x = self._initial_noise(newest.pointcloud, noise, generator)
-            if earlier:
+            if newest.feature is not None and self.config.inference_backend != "compile":
+                cond = torch.cat([f.feature for f in frames], dim=-1)  # (B, T * D)
+                actions = self.call(model, "denoise_from", cond, x, steps)
+            elif earlier:
                 history = torch.cat([f.feature for f in earlier], dim=-1)  # (B, (T-1) * D)
                 actions, newest.feature = self.call(
                     model, "act_with_history", history, newest.pointcloud, newest.state, x, steps
@@ -111,7 +115,8 @@ class ChunkSampler:
         return initial_noise(shape, pointcloud.device, noise, generator)
 
     def call(self, model: PocketDP3Model, name: str, *args):
-        """`model.<name>(*args)` (`act`, `act_with_history` or `encode_frame`), eager or compiled.
+        """`model.<name>(*args)` (`act`, `act_with_history`, `encode_frame`; `denoise_from` eager only), eager or
+        compiled.
 
         Compiled: through torch.compile (Inductor), compiled on its first call for each input shape, dtype and
         device, then one fused program per call; the same inputs give the eager values to float rounding
