@@ -12,7 +12,8 @@ import torch
 from benchmarks.baseline import modeling_pocketdp3_today as today  # noqa: E402
 from benchmarks.baseline import pointcloud_today  # noqa: E402
 from fixtures.configs import make_batch, make_config
-from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, ddim_steps, make_noise_scheduler  # noqa: E402
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy  # noqa: E402
+from lerobot_pocketdp3.network.sampler import ddim_steps, make_noise_scheduler  # noqa: E402
 from lerobot_pocketdp3.pointcloud import CameraIntrinsics, CameraPose, CropBox, PointCloudPipeline  # noqa: E402
 
 

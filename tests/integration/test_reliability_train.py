@@ -28,7 +28,8 @@ from safetensors.torch import load_file
 
 from fixtures.synthetic import write_synthetic_dataset
 from lerobot_pocketdp3.compat import tracker_flags
-from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, training_noise_seed
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+from lerobot_pocketdp3.network.sampler import training_noise_seed
 
 BIN = Path(sys.executable).parent
 N = 3  # resume at step N of a 2N-step run
@@ -126,8 +127,8 @@ def test_resume_ends_where_the_uninterrupted_run_ends(full_run, data):
     assert all(resumed[s] == full_curve[s] for s in resumed), (resumed, full_curve)
     # ... and the step-N state really differs from step 2N (the comparison can fail).
     assert not torch.equal(
-        _tensors(full / "checkpoints" / f"{N:06d}")["model/model.mixer.output_proj.weight"],
-        ta["model/model.mixer.output_proj.weight"],
+        _tensors(full / "checkpoints" / f"{N:06d}")["model/model.denoiser.output_proj.weight"],
+        ta["model/model.denoiser.output_proj.weight"],
     )
 
 
