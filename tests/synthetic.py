@@ -66,4 +66,5 @@ def assert_fast_reader_in_worker(worker_id: int) -> None:
     only the dataset's own pickle can have brought the fast reader into a spawned worker."""
     from lerobot.datasets.dataset_reader import DatasetReader
 
-    assert DatasetReader._query_hf_dataset.__module__ == "lerobot_pocketdp3.fast_loading", "fast reader not in worker"
+    method = "get_items" if hasattr(DatasetReader, "get_items") else "_query_hf_dataset"  # LeRobot 0.7 / 0.6
+    assert getattr(DatasetReader, method).__module__ == "lerobot_pocketdp3.fast_loading", "fast reader not in worker"

@@ -1,5 +1,10 @@
-"""The fast numeric reader gives exactly what LeRobot's own reader gives, key by key, dtype by dtype, and is on only
-where it was switched on (LeRobot 0.6; on 0.7 LeRobot's reader is used as it is)."""
+"""The fast numeric reader gives exactly what LeRobot's own reader gives (keys and their order, dtypes, shapes, values,
+padding masks, windows clamped at episode boundaries), on the installed LeRobot's reader API (0.6's per-item
+``_query_hf_dataset``, 0.7's batched ``get_items``), in spawned DataLoader workers too, and is on only where it was
+switched on."""
+
+import logging
+import pickle
 
 import numpy as np
 import pytest
@@ -16,14 +21,52 @@ DELTAS = {
     "observation.state": [-0.1, 0.0],
     "action": [i / 10 for i in range(-1, 15)],
 }
-NATIVE = fast_loading.lerobot_reads_windows_natively()
-needs_06 = pytest.mark.skipif(NATIVE, reason="LeRobot 0.7 reads windows itself; the fast reader is not used there")
+# The mixed dataset: an image with a window (LeRobot's code reads it), float64 and int32 columns (LeRobot gives
+# float32 and int64), a bool column, a task per episode.
+MIXED_DELTAS = {"observation.image": [-0.1, 0.0], "observation.state": [-0.2, 0.0], "action": [0.0, 0.1, 0.2]}
+BATCHED = fast_loading.patched_method() == "get_items"
+PATCHED = fast_loading.patched_method()
+
+
+def _write_mixed_dataset(root) -> None:
+    features = {
+        "observation.pointcloud": {"dtype": "float32", "shape": (8, 3), "names": None},
+        "observation.state": {"dtype": "float64", "shape": (2,), "names": None},
+        "observation.count": {"dtype": "int32", "shape": (1,), "names": None},
+        "observation.flag": {"dtype": "bool", "shape": (1,), "names": None},
+        "observation.image": {"dtype": "image", "shape": (8, 8, 3), "names": ["height", "width", "channels"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+    }
+    ds = LeRobotDataset.create(repo_id="local/mixed", fps=10, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(0)
+    for episode in range(2):
+        for t in range(5):
+            ds.add_frame(
+                {
+                    "observation.pointcloud": rng.standard_normal((8, 3)).astype(np.float32),
+                    "observation.state": rng.standard_normal(2),
+                    "observation.count": np.array([t], dtype=np.int32),
+                    "observation.flag": np.array([t % 2 == 0]),
+                    "observation.image": rng.integers(0, 256, (8, 8, 3), dtype=np.uint8),
+                    "action": rng.standard_normal(2).astype(np.float32),
+                    "task": f"task {episode}",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
 
 
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     root = tmp_path_factory.mktemp("fast") / "data"
     write_synthetic_dataset(root, n_episodes=3, episode_len=20, n_points=32)
+    return root
+
+
+@pytest.fixture(scope="module")
+def mixed_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mixed") / "data"
+    _write_mixed_dataset(root)
     return root
 
 
@@ -35,44 +78,93 @@ def fast_reader():
     fast_loading.disable()
 
 
-@needs_06
-@pytest.mark.parametrize("episodes", [None, [0, 2]])
-def test_fast_reader_matches_lerobots_reader(root, episodes):
-    fast_loading.disable()
-    ds = LeRobotDataset("local/synthetic", root=root, delta_timestamps=DELTAS, episodes=episodes)
-    indices = list(range(len(ds)))
-    reference = [ds[i] for i in indices]
-    assert fast_loading.enable()
-    try:
-        fast = [ds[i] for i in indices]
-    finally:
-        fast_loading.disable()
-    for ref, new in zip(reference, fast, strict=True):
-        assert set(ref) == set(new)
+def assert_same_items(reference: list[dict], items: list[dict]) -> None:
+    assert len(reference) == len(items)
+    for ref, new in zip(reference, items, strict=True):
+        assert list(ref) == list(new)
         for key, value in ref.items():
             if isinstance(value, torch.Tensor):
                 assert value.dtype == new[key].dtype and value.shape == new[key].shape, key
                 torch.testing.assert_close(value, new[key], rtol=0, atol=0, msg=key)
             else:
-                assert value == new[key], key
-    # The windows really are windows: first frame of an episode repeats and is flagged as padding.
-    first = fast[0]
-    assert first["observation.pointcloud"].shape == (2, 32, 3)
-    assert first["observation.pointcloud_is_pad"].tolist() == [True, False]
-    np.testing.assert_array_equal(first["observation.pointcloud"][0], first["observation.pointcloud"][1])
+                assert type(value) is type(new[key]) and value == new[key], key
 
 
-def test_switched_on_by_pocketdp3s_training_windows_only_on_lerobot_06():
+def _open(root, name, episodes=None) -> LeRobotDataset:
+    repo_id, deltas = ("local/mixed", MIXED_DELTAS) if name == "mixed" else ("local/synthetic", DELTAS)
+    return LeRobotDataset(repo_id, root=root, delta_timestamps=deltas, episodes=episodes)
+
+
+def _read(ds, order) -> tuple[list[dict], list[dict] | None]:
+    """Every item one by one, and (on a batched reader) the items of `order` as one batch."""
+    items = [ds[i] for i in range(len(ds))]
+    return items, ds.__getitems__(order) if BATCHED else None
+
+
+@pytest.mark.parametrize(("name", "episodes"), [("synthetic", None), ("synthetic", [0, 2]), ("mixed", None)])
+def test_fast_reader_matches_lerobots_reader(root, mixed_root, name, episodes):
+    fast_loading.disable()
+    ds = _open(mixed_root if name == "mixed" else root, name, episodes)
+    order = list(np.random.default_rng(0).permutation(len(ds))) + [0, 0, len(ds) - 1]
+    reference = _read(ds, order)
+    assert fast_loading.enable()
+    try:
+        fast = _read(ds, order)
+        if BATCHED:  # the fast items were served, not LeRobot's after a failed first-batch check
+            state = ds.reader._pocketdp3_marker
+            assert state.checked and not state.use_lerobots
+    finally:
+        fast_loading.disable()
+    assert_same_items(reference[0], fast[0])
+    if BATCHED:
+        assert_same_items(reference[1], fast[1])
+    # The windows really are windows: an episode's first frame repeats in the window and is flagged as padding.
+    first = fast[0][0]
+    if name == "synthetic":
+        assert first["observation.pointcloud"].shape == (2, 32, 3)
+        assert first["observation.pointcloud_is_pad"].tolist() == [True, False]
+        np.testing.assert_array_equal(first["observation.pointcloud"][0], first["observation.pointcloud"][1])
+        last = fast[0][len(ds) - 1]
+        assert last["action_is_pad"].tolist() == [False, False] + [True] * 14
+    else:
+        assert first["observation.state"].dtype == torch.float32 and first["observation.count"].dtype == torch.int64
+        assert first["observation.image"].shape == (2, 3, 8, 8) and first["task"] == "task 0"
+
+
+@pytest.mark.skipif(not BATCHED, reason="the first-batch check is the batched reader's (LeRobot 0.7)")
+def test_batched_reader_keeps_lerobots_where_its_first_batch_differs(root, fast_reader, monkeypatch, caplog):
+    """A LeRobot release that assembled items differently would show on the first batch: that reader then logs a
+    warning and serves LeRobot's items from there on."""
+    fast_items = fast_loading._fast_items
+
+    def one_value_off(*args):
+        items = fast_items(*args)
+        items[0]["action"] = items[0]["action"] + 1
+        return items
+
+    monkeypatch.setattr(fast_loading, "_fast_items", one_value_off)
+    ds = _open(root, "synthetic")
+    with caplog.at_level(logging.WARNING, logger=fast_loading.__name__):
+        first = ds.__getitems__([3, 4])
+    assert "differs from LeRobot's" in caplog.text and "'action'" in caplog.text
+    later = ds.__getitems__([5, 6])
+    fast_loading.disable()
+    assert_same_items(ds.__getitems__([3, 4]), first)
+    assert_same_items(ds.__getitems__([5, 6]), later)
+
+
+def test_switched_on_by_pocketdp3s_training_windows():
     """Building a PocketDP3 config changes nothing; LeRobot asking it for its training windows (what lerobot-train's
-    dataset factory does) switches the reader on, on LeRobot 0.6 only; disable() puts LeRobot's back."""
+    dataset factory does) switches the reader on; disable() puts LeRobot's back."""
     fast_loading.disable()
-    lerobots = vars(DatasetReader)["_query_hf_dataset"]
+    lerobots = {name: vars(DatasetReader)[name] for name in (PATCHED, "__init__")}
     config = make_config()
-    assert vars(DatasetReader)["_query_hf_dataset"] is lerobots and not fast_loading.is_enabled()
+    assert {name: vars(DatasetReader)[name] for name in lerobots} == lerobots and not fast_loading.is_enabled()
     assert config.observation_delta_indices == [-1, 0]
-    assert fast_loading.is_enabled() is not NATIVE
+    assert fast_loading.is_enabled()
+    assert vars(DatasetReader)[PATCHED].__module__ == "lerobot_pocketdp3.fast_loading"
     fast_loading.disable()
-    assert vars(DatasetReader)["_query_hf_dataset"] is lerobots and not fast_loading.is_enabled()
+    assert {name: vars(DatasetReader)[name] for name in lerobots} == lerobots and not fast_loading.is_enabled()
 
 
 def test_switch_off_with_environment_variable(monkeypatch):
@@ -83,22 +175,36 @@ def test_switch_off_with_environment_variable(monkeypatch):
     assert not fast_loading.is_enabled()
 
 
-@needs_06
-def test_fast_reader_reaches_spawned_dataloader_workers(root, fast_reader):
-    """lerobot-train spawns its DataLoader workers; the dataset's pickle carries the fast reader along."""
-    ds = LeRobotDataset("local/synthetic", root=root, delta_timestamps=DELTAS)
-    loader = torch.utils.data.DataLoader(
-        ds, batch_size=4, num_workers=1, multiprocessing_context="spawn", worker_init_fn=assert_fast_reader_in_worker
-    )
-    batch = next(iter(loader))
-    assert batch["observation.pointcloud"].shape == (4, 2, 32, 3)
+def test_extracted_arrays_stay_out_of_the_datasets_pickle(root, fast_reader):
+    ds = _open(root, "synthetic")
+    size = len(pickle.dumps(ds))
+    ds[0], ds[len(ds) - 1]  # noqa: B018  the arrays are extracted here
+    extracted = sum(array.nbytes for array in ds.reader._pocketdp3_marker.arrays.values())
+    assert extracted > 20_000  # the point clouds alone: 60 frames x 32 x 3 float32
+    assert len(pickle.dumps(ds.reader._pocketdp3_marker)) < 200
+    assert len(pickle.dumps(ds)) < size + extracted / 4  # what grows is LeRobot's own column views
+    assert pickle.loads(pickle.dumps(ds)).reader._pocketdp3_marker.arrays == {}
 
 
-@pytest.mark.skipif(not NATIVE, reason="LeRobot 0.7's reader")
-def test_lerobot_07_reads_pocketdp3_windows_with_its_own_reader(root):
-    lerobots = vars(DatasetReader)["_query_hf_dataset"]
-    assert fast_loading.enable() is False
-    ds = LeRobotDataset("local/synthetic", root=root, delta_timestamps=DELTAS)
-    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
-    assert vars(DatasetReader)["_query_hf_dataset"] is lerobots
+def test_fast_reader_reaches_spawned_dataloader_workers(root):
+    """lerobot-train spawns its DataLoader workers; the dataset's pickle carries the fast reader along, and the batch
+    a worker makes is LeRobot's."""
+    fast_loading.disable()
+    reference = torch.utils.data.default_collate([_open(root, "synthetic")[i] for i in range(4)])
+    assert fast_loading.enable()
+    try:
+        ds = _open(root, "synthetic")
+        loader = torch.utils.data.DataLoader(
+            ds, batch_size=4, num_workers=1, multiprocessing_context="spawn", worker_init_fn=assert_fast_reader_in_worker
+        )
+        batch = next(iter(loader))
+    finally:
+        fast_loading.disable()
     assert batch["observation.pointcloud"].shape == (4, 2, 32, 3) and batch["action"].shape == (4, 16, 4)
+    assert list(batch) == list(reference)
+    for key, value in reference.items():
+        if isinstance(value, torch.Tensor):
+            assert batch[key].dtype == value.dtype, key
+            torch.testing.assert_close(batch[key], value, rtol=0, atol=0, msg=key)
+        else:
+            assert batch[key] == value, key
