@@ -195,7 +195,11 @@ def test_fast_reader_reaches_spawned_dataloader_workers(root):
     try:
         ds = _open(root, "synthetic")
         loader = torch.utils.data.DataLoader(
-            ds, batch_size=4, num_workers=1, multiprocessing_context="spawn", worker_init_fn=assert_fast_reader_in_worker
+            ds,
+            batch_size=4,
+            num_workers=1,
+            multiprocessing_context="spawn",
+            worker_init_fn=assert_fast_reader_in_worker,
         )
         batch = next(iter(loader))
     finally:
