@@ -144,7 +144,7 @@ POLICY_ARGS = {
 @pytest.mark.parametrize("policy", ["act", "pocketdp3"])
 def test_lerobot_train_keeps_lerobots_reader_unless_it_trains_pocketdp3(tmp_path, policy):
     """A real lerobot-train run (LeRobot's entry point, plugins discovered by LeRobot) reports which reader it had:
-    LeRobot's own for ACT on every LeRobot; PocketDP3's numeric reader for PocketDP3 on 0.6 only."""
+    LeRobot's own for ACT; PocketDP3's numeric reader for PocketDP3 (on LeRobot 0.6 and 0.7 alike)."""
     data = tmp_path / "data"
     _write_state_dataset(data) if policy == "act" else write_synthetic_dataset(data, n_episodes=2, episode_len=12)
     args = [
@@ -171,10 +171,13 @@ def test_lerobot_train_keeps_lerobots_reader_unless_it_trains_pocketdp3(tmp_path
     report = json.loads(line.removeprefix("TRAIN_PROBE "))
     assert report["plugin_imported"]  # LeRobot's plugin discovery imported PocketDP3 in both runs
     assert report["lerobots_own"]["LeRobotDataset.save_episode"] or _camera_still_patches_save_episode()
-    fast = policy == "pocketdp3" and not fast_loading.lerobot_reads_windows_natively()
-    assert report["lerobots_own"]["DatasetReader._query_hf_dataset"] is not fast
+    fast = policy == "pocketdp3"
+    method = fast_loading.patched_method()  # get_items on LeRobot 0.7, _query_hf_dataset on 0.6
+    assert report["lerobots_own"][f"DatasetReader.{method}"] is not fast
     assert report["lerobots_own"]["DatasetReader.__init__"] is not fast
+    assert report["lerobots_own"]["DatasetReader._query_hf_dataset"] is (method != "_query_hf_dataset" or not fast)
     assert (report["reader"] == "lerobot_pocketdp3.fast_loading") is fast
+    assert "differs from LeRobot's" not in result.stderr + result.stdout  # the fast reader's first-batch check
 
 
 @pytest.mark.slow

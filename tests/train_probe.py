@@ -12,8 +12,11 @@ from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.scripts.lerobot_train import main
 
+# The reader's entry point that a data-loading speed-up would replace: get_items (LeRobot 0.7) or _query_hf_dataset.
+READER_METHOD = "get_items" if hasattr(DatasetReader, "get_items") else "_query_hf_dataset"
 WATCHED = {
     "DatasetReader._query_hf_dataset": (DatasetReader, "_query_hf_dataset"),
+    f"DatasetReader.{READER_METHOD}": (DatasetReader, READER_METHOD),
     "DatasetReader.__init__": (DatasetReader, "__init__"),
     "LeRobotDataset.save_episode": (LeRobotDataset, "save_episode"),
 }
@@ -25,6 +28,6 @@ if __name__ == "__main__":
     report = {
         "plugin_imported": "lerobot_pocketdp3" in sys.modules,
         "lerobots_own": {name: vars(cls)[attr] is lerobots[name] for name, (cls, attr) in WATCHED.items()},
-        "reader": getattr(vars(DatasetReader)["_query_hf_dataset"], "__module__", None),
+        "reader": getattr(vars(DatasetReader)[READER_METHOD], "__module__", None),
     }
     print("TRAIN_PROBE " + json.dumps(report))
