@@ -8,8 +8,8 @@ state (9,), action (4,); ``--with-image`` adds a (128, 128, 3) image as the coll
 batch 128, at ``num_workers`` 0 and 2. Each batch is (B, 2, 512, 3) + (B, 2, 9) + (B, 16, 4).
 
 Compared in the same run with (a) the PocketDP3-tiny training step alone on a ready batch and (b) the
-whole loop: load a batch, run the real preprocessor (normalisation), one training step. Both with LeRobot
-0.6.1's own dataset reader and with ``lerobot_pocketdp3.fast_loading`` (switched on for PocketDP3's training runs),
+whole loop: load a batch, run the real preprocessor (normalisation), one training step. Both with the installed
+LeRobot's own dataset reader and with ``lerobot_pocketdp3.fast_loading`` (switched on for PocketDP3's training runs),
 which serves numeric columns from numpy instead of python lists. ``benchmarks/reader_versions.py`` compares the
 readers of LeRobot 0.6 and 0.7.
 
@@ -120,7 +120,7 @@ def make_loader(ds, config, batch_size: int, num_workers: int, device):
 
 
 def use_reader(kind: str) -> None:
-    """'lerobot': LeRobot's own DatasetReader; 'fast': lerobot_pocketdp3.fast_loading's numeric reader (LeRobot 0.6).
+    """'lerobot': LeRobot's own DatasetReader; 'fast': lerobot_pocketdp3.fast_loading's numeric reader.
 
     The environment variable reaches the DataLoader workers, which switch the fast reader on by themselves.
     """
@@ -132,7 +132,7 @@ def use_reader(kind: str) -> None:
     else:
         os.environ["POCKETDP3_FAST_LOADER"] = "1"
         if not fast_loading.enable():
-            raise SystemExit(f"the fast reader does not apply to LeRobot {_lerobot_version()}: it reads windows itself")
+            raise SystemExit(f"the fast reader does not apply to LeRobot {_lerobot_version()} (see the log)")
 
 
 def _lerobot_version() -> str:
