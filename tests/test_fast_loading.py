@@ -90,21 +90,33 @@ def assert_same_items(reference: list[dict], items: list[dict]) -> None:
                 assert type(value) is type(new[key]) and value == new[key], key
 
 
+def _augment(image: torch.Tensor) -> torch.Tensor:
+    """A random image augmentation: the fast reader must draw what LeRobot's draws."""
+    return image + torch.rand(())
+
+
 def _open(root, name, episodes=None) -> LeRobotDataset:
-    repo_id, deltas = ("local/mixed", MIXED_DELTAS) if name == "mixed" else ("local/synthetic", DELTAS)
-    return LeRobotDataset(repo_id, root=root, delta_timestamps=deltas, episodes=episodes)
+    if name == "synthetic":
+        return LeRobotDataset("local/synthetic", root=root, delta_timestamps=DELTAS, episodes=episodes)
+    transforms = _augment if name == "augmented" else None
+    return LeRobotDataset(
+        "local/mixed", root=root, delta_timestamps=MIXED_DELTAS, episodes=episodes, image_transforms=transforms
+    )
 
 
 def _read(ds, order) -> tuple[list[dict], list[dict] | None]:
-    """Every item one by one, and (on a batched reader) the items of `order` as one batch."""
+    """Every item one by one, and (on a batched reader) the items of `order` as one batch, from a fixed seed."""
+    torch.manual_seed(0)
     items = [ds[i] for i in range(len(ds))]
     return items, ds.__getitems__(order) if BATCHED else None
 
 
-@pytest.mark.parametrize(("name", "episodes"), [("synthetic", None), ("synthetic", [0, 2]), ("mixed", None)])
+@pytest.mark.parametrize(
+    ("name", "episodes"), [("synthetic", None), ("synthetic", [0, 2]), ("mixed", None), ("augmented", [1])]
+)
 def test_fast_reader_matches_lerobots_reader(root, mixed_root, name, episodes):
     fast_loading.disable()
-    ds = _open(mixed_root if name == "mixed" else root, name, episodes)
+    ds = _open(root if name == "synthetic" else mixed_root, name, episodes)
     order = list(np.random.default_rng(0).permutation(len(ds))) + [0, 0, len(ds) - 1]
     reference = _read(ds, order)
     assert fast_loading.enable()
@@ -128,7 +140,7 @@ def test_fast_reader_matches_lerobots_reader(root, mixed_root, name, episodes):
         assert last["action_is_pad"].tolist() == [False, False] + [True] * 14
     else:
         assert first["observation.state"].dtype == torch.float32 and first["observation.count"].dtype == torch.int64
-        assert first["observation.image"].shape == (2, 3, 8, 8) and first["task"] == "task 0"
+        assert first["observation.image"].shape == (2, 3, 8, 8) and first["task"] == f"task {(episodes or [0])[0]}"
 
 
 @pytest.mark.skipif(not BATCHED, reason="the first-batch check is the batched reader's (LeRobot 0.7)")

@@ -537,7 +537,7 @@ class PocketDP3Config(PreTrainedConfig):
     def observation_delta_indices(self) -> list:
         """The observation window of a training sample. LeRobot reads it to build a training dataset
         (``lerobot-train``'s dataset factory, right before the dataset), which is where PocketDP3's numeric reader is
-        switched on for the process (:mod:`lerobot_pocketdp3.fast_loading`; a no-op on LeRobot 0.7)."""
+        switched on for the process (:mod:`lerobot_pocketdp3.fast_loading`)."""
         fast_loading.enable()
         return list(range(1 - self.n_obs_steps, 1))
 

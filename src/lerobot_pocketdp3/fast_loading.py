@@ -277,6 +277,20 @@ def _first_difference(reference: list[dict], items: list[dict]) -> str | None:
     return None
 
 
+def _rng_states() -> tuple:
+    import random
+
+    return torch.random.get_rng_state(), np.random.get_state(), random.getstate()
+
+
+def _set_rng_states(states: tuple) -> None:
+    import random
+
+    torch.random.set_rng_state(states[0])
+    np.random.set_state(states[1])
+    random.setstate(states[2])
+
+
 def _fast_get_items(original, query_hf_dataset):
     """LeRobot 0.7's ``get_items(indices)`` with the numeric columns, windows and padding read with numpy."""
 
@@ -289,12 +303,15 @@ def _fast_get_items(original, query_hf_dataset):
         indices = list(indices)
         if not indices:
             return original(self, indices)
+        first = not state.checked
+        rng = _rng_states() if first else None  # the first batch is read twice, with the same random draws
         items = _fast_items(self, state, indices, query_hf_dataset)
         if items is None:
             state.use_lerobots = True
             return original(self, indices)
-        if not state.checked:
+        if first:
             state.checked = True
+            _set_rng_states(rng)
             reference = original(self, indices)
             difference = _first_difference(reference, items)
             if difference is not None:
