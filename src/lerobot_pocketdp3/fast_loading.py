@@ -131,10 +131,12 @@ class _FastReaderState:
         return (_state_after_enable, ())
 
     def numeric(self, hf_dataset, keys) -> dict[str, np.ndarray]:
-        """The arrays of those of `keys` that are numeric columns of `hf_dataset` (extracted on first use)."""
-        if self.source is not hf_dataset:
+        """The arrays of those of `keys` that are numeric columns of `hf_dataset` (extracted on first use; a new
+        dataset or a new transform on it starts afresh, first-batch check included)."""
+        source = (hf_dataset, hf_dataset.format["format_kwargs"].get("transform"))
+        if self.source is None or any(a is not b for a, b in zip(self.source, source, strict=True)):
             self.__init__()
-            self.source = hf_dataset
+            self.source = source
         for key in keys:
             if key not in self.arrays and key not in self.skip:
                 array = _column_array(hf_dataset, key)
