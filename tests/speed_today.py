@@ -6,9 +6,10 @@ computed (loss, gradients, sampled actions, cropped points) on inputs that are s
 weights and does not depend on any module's initialisation order). Gradients are stored as a sketch: per tensor,
 its norm and its entries at up to :data:`SKETCH_ENTRIES` fixed positions.
 
-Regenerate (needs the git history; the revision's ``src`` runs in a subprocess)::
+Regenerate (needs the git history; the revision's ``src`` runs in a subprocess, by default the parent of the
+speed-up commit, whose code the fixture was first written from)::
 
-    python tests/speed_today.py [--rev 8f0f516]
+    python tests/speed_today.py [--rev REV]
 """
 
 from __future__ import annotations
