@@ -105,8 +105,12 @@ def materialise(rev: str, repo: Path = REPO_ROOT, cache: Path = CACHE_DIR) -> Pa
 
 
 def _label_working_tree(repo: Path) -> dict[str, str]:
-    head = _git(repo, "log", "-1", "--format=%H%n%h").stdout.splitlines()
-    dirty = bool(_git(repo, "status", "--porcelain", "--", "src").stdout.strip())
+    """The working tree's HEAD and whether its src/ has uncommitted changes ("unknown" without git)."""
+    try:
+        head = _git(repo, "log", "-1", "--format=%H%n%h").stdout.splitlines()
+        dirty = bool(_git(repo, "status", "--porcelain", "--", "src").stdout.strip())
+    except RevisionError:
+        head, dirty = [], False
     short = (head[1] if len(head) > 1 else "unknown") + (" + uncommitted changes in src" if dirty else "")
     return {"asked": "working tree", "sha": head[0] if head else "", "short": short, "subject": "the working tree"}
 
@@ -153,7 +157,11 @@ class Worker:
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))
         command = [sys.executable, "-c", "from benchmarks.revision import _serve; _serve()", str(self.tree / "src")]
         self._proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True)
-        self._request({"op": "ping"})
+        try:
+            self._request({"op": "ping"})  # the worker's first request checks that its tree is the one imported
+        except BaseException:
+            self.close()
+            raise
 
     def __enter__(self) -> Worker:
         return self

@@ -66,7 +66,7 @@ from benchmarks._common import (  # noqa: E402
     write_results,
 )
 from benchmarks.latency import Stopwatch, synthetic_scene  # noqa: E402
-from benchmarks.revision import Worker  # noqa: E402
+from benchmarks.revision import CACHE_DIR, REPO_ROOT, Worker  # noqa: E402
 from benchmarks.train_throughput import synthetic_batch  # noqa: E402
 
 # The code before the speed-ups: the parent of the commit that brought them.
@@ -346,16 +346,22 @@ def run_eval(n_episodes: int, task: str, device: str, amp: bool, weights: str) -
 class Sides:
     """The two workers (baseline revision, working tree) and the weights files they share."""
 
-    def __init__(self, baseline_rev: str, threads: int, device: str, weights_dir: Path):
+    def __init__(
+        self, baseline_rev: str, threads: int, device: str, weights_dir: Path, repo: Path = REPO_ROOT, cache=CACHE_DIR
+    ):
         self.device, self.weights_dir = device, weights_dir
-        self.base = Worker(baseline_rev)
+        self.base = Worker(baseline_rev, repo=repo, cache=cache)
         try:
             self.new = Worker(None)
         except BaseException:
             self.base.close()
             raise
-        for w in (self.base, self.new):
-            w.call("benchmarks.speed:worker_setup", threads=threads, device=device)
+        try:
+            for w in (self.base, self.new):
+                w.call("benchmarks.speed:worker_setup", threads=threads, device=device)
+        except BaseException:
+            self.close()
+            raise
         self.base_name = f"baseline ({self.base.label})"
         self.weights_shared = True
 

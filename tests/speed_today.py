@@ -23,7 +23,6 @@ import numpy as np
 import torch
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "speed_today.npz"
-DEFAULT_REV = "8f0f516"  # the parent of the speed-up commit
 SKETCH_ENTRIES = 64
 
 TRAIN_CASES = ((64, 4), (512, 8))  # (n_points, batch_size)
@@ -164,15 +163,18 @@ def _generate_here() -> dict[str, list]:
 
 
 def main() -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for benchmarks/
+    from benchmarks.revision import call_at_revision
+    from benchmarks.speed import DEFAULT_BASELINE_REV
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--rev", default=DEFAULT_REV, help=f"the git revision whose code computes it (default {DEFAULT_REV})"
+        "--rev",
+        default=DEFAULT_BASELINE_REV,
+        help=f"the git revision whose code computes it (default {DEFAULT_BASELINE_REV}, speed.py's baseline)",
     )
     parser.add_argument("--out", type=Path, default=FIXTURE)
     args = parser.parse_args()
-    root = Path(__file__).resolve().parents[1]
-    sys.path.insert(0, str(root))
-    from benchmarks.revision import call_at_revision
 
     raw = call_at_revision(args.rev, "speed_today:_generate_here", extra_path=[Path(__file__).resolve().parent])
     arrays = {k: np.array(values, dtype=np.dtype(dt)).reshape(shape) for k, (dt, shape, values) in raw.items()}
