@@ -66,7 +66,7 @@ from benchmarks._common import (  # noqa: E402
     write_results,
 )
 from benchmarks.latency import Stopwatch, synthetic_scene  # noqa: E402
-from benchmarks.revision import CACHE_DIR, REPO_ROOT, Worker  # noqa: E402
+from benchmarks.revision import CACHE_DIR, REPO_ROOT, RevisionError, Worker  # noqa: E402
 from benchmarks.train_throughput import synthetic_batch  # noqa: E402
 
 # The code before the speed-ups: the parent of the commit that brought them.
@@ -594,13 +594,16 @@ def main() -> None:
     machine["precision"] = precision_name(amp)
 
     with tempfile.TemporaryDirectory(prefix="speed-weights-") as weights_dir:
-        sides = Sides(args.baseline_rev, args.threads, args.device, Path(weights_dir))
         try:
-            if args.baseline_rev != DEFAULT_BASELINE_REV and not args.tag:
-                args.tag = f"vs-{sides.base.revision['short']}"
-            body, data = _run(sides, args, device, amp, quick)
-        finally:
-            sides.close()
+            sides = Sides(args.baseline_rev, args.threads, args.device, Path(weights_dir))
+            try:
+                if args.baseline_rev != DEFAULT_BASELINE_REV and not args.tag:
+                    args.tag = f"vs-{sides.base.revision['short']}"
+                body, data = _run(sides, args, device, amp, quick)
+            finally:
+                sides.close()
+        except RevisionError as err:
+            raise SystemExit(f"benchmarks.speed: {err}") from None
     write_results(
         args,
         "speed",
