@@ -53,9 +53,6 @@ class Revision:
     short: str
     subject: str
 
-    def label(self) -> str:
-        return f"{self.asked} = {self.short}" if self.asked not in (self.sha, self.short) else self.short
-
     def as_dict(self) -> dict[str, str]:
         return {"asked": self.asked, "sha": self.sha, "short": self.short, "subject": self.subject}
 
