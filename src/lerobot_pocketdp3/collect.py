@@ -28,10 +28,11 @@ action space as the env applies it):
 fps is the control rate: MetaWorld 80 (5 x 2.5 ms of simulation per step), Adroit 50 (2 x 5 x 2 ms); DP3 itself
 stores no rate.
 
-The dataset is written into a hidden sibling directory (``.<name>.partial-*``) and renamed to
-``--root`` only once it is complete, so an interrupted run leaves nothing that looks finished. An
-existing ``--root`` is refused unless ``--overwrite``, which replaces it only after the new one is
-complete.
+The dataset is written by :class:`lerobot_pocketdp3.dataset_writer.StagedDataset`: into a hidden sibling
+directory, renamed to ``--root`` only once it is complete, so an error, Ctrl-C or SIGTERM leaves nothing at
+``--root`` or beside it. An existing ``--root`` is refused unless ``--overwrite``, which replaces it only
+after the new one is complete. :func:`collect_episodes` is the protocol above for any frame layout; the
+depth recorder (:mod:`lerobot_pocketdp3.record_metaworld_depth`) runs it too.
 """
 
 from __future__ import annotations
@@ -40,20 +41,18 @@ import argparse
 import contextlib
 import json
 import logging
-import os
-import shutil
-import signal
 import sys
-import tempfile
-import threading
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
+from lerobot_pocketdp3.dataset_writer import StagedDataset, run_cli
 from lerobot_pocketdp3.envs import adroit_tasks
 from lerobot_pocketdp3.envs.adroit import CONTROL_FPS as ADROIT_FPS
 from lerobot_pocketdp3.envs.adroit import AdroitPointCloudEnv
@@ -73,19 +72,21 @@ __all__ = [
     "CollectConfig",
     "CollectResult",
     "CollectionError",
+    "Demos",
     "Episode",
+    "FrameBuilder",
     "Suite",
     "collect",
+    "collect_episodes",
     "dataset_features",
     "main",
+    "pointcloud_frame",
     "run_expert_episode",
 ]
 
 logger = logging.getLogger(__name__)
 
 COLLECTION_INFO_FILE = "meta/pocketdp3_collection.json"
-OBS_STATE_KEY = "observation.state"
-OBS_IMAGE_KEY = "observation.image"
 
 
 class CollectionError(RuntimeError):
@@ -243,40 +244,54 @@ def dataset_features(n_points: int = 512, image_size: int = 128, include_image: 
     """The LeRobotDataset feature spec of a collection."""
     features = {
         OBS_POINTCLOUD: {"dtype": "float32", "shape": (n_points, 3), "names": ["points", "xyz"]},
-        OBS_STATE_KEY: {
+        OBS_STATE: {
             "dtype": "float32",
             "shape": (STATE_DIM,),
             "names": [f"{site}.{axis}" for site in STATE_SITES for axis in "xyz"],
         },
-        OBS_IMAGE_KEY: {
+        OBS_IMAGE: {
             "dtype": "image",
             "shape": (image_size, image_size, 3),
             "names": ["height", "width", "channels"],
         },
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["dx", "dy", "dz", "gripper"]},
+        ACTION: {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["dx", "dy", "dz", "gripper"]},
     }
     if not include_image:
-        del features[OBS_IMAGE_KEY]
+        del features[OBS_IMAGE]
     return features
 
 
+FrameBuilder = Callable[[dict[str, np.ndarray], np.ndarray, int], dict[str, Any]]
+"""``(observation, action, step index) -> dataset frame`` (no task string)."""
+
+
+def pointcloud_frame(obs: dict[str, np.ndarray], action: np.ndarray, t: int) -> dict[str, np.ndarray]:
+    """The frame of a collection: point cloud, state, action and, when rendered, the image."""
+    frame = {OBS_POINTCLOUD: obs["pointcloud"], OBS_STATE: obs["agent_pos"], ACTION: action}
+    if "pixels" in obs:
+        frame[OBS_IMAGE] = obs["pixels"]
+    return frame
+
+
 def run_expert_episode(
-    env: MetaWorldPointCloudEnv | AdroitPointCloudEnv, expert: object, seed: int, max_steps: int
+    env: MetaWorldPointCloudEnv | AdroitPointCloudEnv,
+    expert: object,
+    seed: int,
+    max_steps: int,
+    frame: FrameBuilder = pointcloud_frame,
 ) -> Episode:
     """Roll the expert out for ``max_steps`` steps from ``reset(seed=seed)``.
 
-    The env must not terminate on success (DP3 keeps the whole episode). Frame ``t`` holds the
-    observation before step ``t`` and the action taken there.
+    The env must not terminate on success (DP3 keeps the whole episode). Frame ``t`` is ``frame(obs, action,
+    t)`` of the observation before step ``t`` and the action taken there, clipped to the action space as the
+    env applies it.
     """
     obs, _ = env.reset(seed=seed)
-    frames: list[dict[str, np.ndarray]] = []
+    frames: list[dict[str, Any]] = []
     success_steps = 0
-    for _ in range(max_steps):
+    for t in range(max_steps):
         action = np.clip(expert.get_action(env.expert_observation), -1.0, 1.0).astype(np.float32)
-        frame = {OBS_POINTCLOUD: obs["pointcloud"], OBS_STATE_KEY: obs["agent_pos"], "action": action}
-        if "pixels" in obs:
-            frame[OBS_IMAGE_KEY] = obs["pixels"]
-        frames.append(frame)
+        frames.append(frame(obs, action, t))
         obs, _, terminated, truncated, info = env.step(action)
         success_steps = int(info["success_steps"])
         if terminated or truncated:
@@ -284,161 +299,128 @@ def run_expert_episode(
     return Episode(seed=seed, frames=frames, success_steps=success_steps)
 
 
-def _check_target(root: Path, overwrite: bool) -> None:
-    if root.exists() and not overwrite:
-        raise FileExistsError(
-            f"{root} already exists; choose another --root or pass --overwrite to replace it "
-            "(old and new episodes are never mixed)"
-        )
-    if root.exists() and not root.is_dir():
-        raise FileExistsError(f"{root} exists and is not a directory")
+@dataclass
+class Demos:
+    """The episodes :func:`collect_episodes` kept (seeds, success steps, frames) and the seeds it rejected."""
+
+    seeds: list[int] = field(default_factory=list)
+    success_steps: list[int] = field(default_factory=list)
+    frames: int = 0
+    rejected_seeds: list[int] = field(default_factory=list)
+    simulated_frames: int = 0
+    """Frames stepped in all, rejected episodes included."""
+
+
+def collect_episodes(
+    env: MetaWorldPointCloudEnv | AdroitPointCloudEnv,
+    config: CollectConfig,
+    save: Callable[[Episode], None],
+    frame: FrameBuilder = pointcloud_frame,
+) -> Demos:
+    """DP3's protocol: ``save`` every expert episode that meets the keep rule until ``config.episodes`` are saved.
+
+    Seeds run ``config.seed_start``, ``+ 1``, ...; each episode is :func:`run_expert_episode` of
+    ``config.max_steps`` steps, kept when the task was solved on at least ``config.min_success_steps`` steps.
+
+    Raises:
+        CollectionError: more than ``config.max_retries`` episodes were rejected.
+    """
+    from tqdm import tqdm
+
+    suite = Suite.of(config.task)
+    demos = Demos()
+    expert = env.make_expert()
+    seed = config.seed_start
+    with (
+        warnings.catch_warnings(),
+        tqdm(total=config.episodes, desc=f"{suite.task} demos", unit="ep", disable=not config.progress) as bar,
+    ):
+        # MetaWorld's experts warn on every rollout that their gains saturate the action clip.
+        warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+        while len(demos.seeds) < config.episodes:
+            episode = run_expert_episode(env, expert, seed, config.max_steps, frame)
+            demos.simulated_frames += len(episode.frames)
+            if episode.success_steps >= config.min_success_steps and len(episode.frames) >= 2:
+                save(episode)
+                demos.seeds.append(seed)
+                demos.success_steps.append(episode.success_steps)
+                demos.frames += len(episode.frames)
+                bar.update(1)
+            else:
+                demos.rejected_seeds.append(seed)
+                logger.info(
+                    "%s: seed %d rejected (succeeded on %d of %d steps, need %d)",
+                    suite.task,
+                    seed,
+                    episode.success_steps,
+                    len(episode.frames),
+                    config.min_success_steps,
+                )
+                if len(demos.rejected_seeds) > config.max_retries:
+                    raise CollectionError(
+                        f"the expert for {suite.task} failed {len(demos.rejected_seeds)} episodes "
+                        f"(seeds {demos.rejected_seeds}; needs success on >= {config.min_success_steps} of "
+                        f"{config.max_steps * suite.success_steps_per_step} "
+                        f"{'simulator ' if suite.success_steps_per_step > 1 else ''}steps) "
+                        f"and kept only {len(demos.seeds)} of {config.episodes}; "
+                        "raise --max-retries or --max-steps, or pick another task"
+                    )
+            bar.set_postfix(rejected=len(demos.rejected_seeds))
+            seed += 1
+    return demos
 
 
 def collect(config: CollectConfig) -> CollectResult:
     """Collect ``config.episodes`` successful expert episodes into a LeRobotDataset at ``config.root``."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from tqdm import tqdm
-
-    root = Path(config.root).expanduser().resolve()
-    _check_target(root, config.overwrite)
-    root.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
-    staging = work / root.name
     suite = Suite.of(config.task)
-    task = suite.task
-    env = suite.make_env(config)
-    dataset = None
-    kept: list[Episode] = []
-    failed: list[int] = []
-    simulated = 0
-    start = time.perf_counter()
-    try:
-        dataset = LeRobotDataset.create(
-            repo_id=config.repo_id,
-            fps=suite.fps,
-            features=suite.features(env, config),
-            root=staging,
-            robot_type=suite.robot_type,
-            use_videos=False,
-            image_writer_threads=config.image_writer_threads,
-        )
-        expert = env.make_expert()
-        seed = config.seed_start
-        with (
-            warnings.catch_warnings(),
-            tqdm(total=config.episodes, desc=f"{task} demos", unit="ep", disable=not config.progress) as bar,
-        ):
-            # MetaWorld's experts warn on every rollout that their gains saturate the action clip.
-            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
-            while len(kept) < config.episodes:
-                episode = run_expert_episode(env, expert, seed, config.max_steps)
-                simulated += len(episode.frames)
-                if episode.success_steps >= config.min_success_steps and len(episode.frames) >= 2:
-                    for frame in episode.frames:
-                        dataset.add_frame({**frame, "task": task})
-                    dataset.save_episode()
-                    kept.append(episode)
-                    bar.update(1)
-                else:
-                    failed.append(seed)
-                    logger.info(
-                        "%s: seed %d rejected (succeeded on %d of %d steps, need %d)",
-                        task,
-                        seed,
-                        episode.success_steps,
-                        len(episode.frames),
-                        config.min_success_steps,
-                    )
-                    if len(failed) > config.max_retries:
-                        raise CollectionError(
-                            f"the expert for {task} failed {len(failed)} episodes "
-                            f"(seeds {failed}; needs success on >= {config.min_success_steps} of "
-                            f"{config.max_steps * suite.success_steps_per_step} "
-                            f"{'simulator ' if suite.success_steps_per_step > 1 else ''}steps) "
-                            f"and kept only {len(kept)} of {config.episodes}; "
-                            "raise --max-retries or --max-steps, or pick another task"
-                        )
-                bar.set_postfix(rejected=len(failed))
-                seed += 1
-        dataset.finalize()
-        seconds = time.perf_counter() - start
-        result = CollectResult(
-            root=root,
-            task=task,
-            episodes=len(kept),
-            frames=sum(len(e.frames) for e in kept),
-            seeds=[e.seed for e in kept],
-            failed_seeds=failed,
-            seconds=seconds,
-            simulated_frames=simulated,
-            success_steps=[e.success_steps for e in kept],
-        )
-        info = {
-            "task": task,
-            "suite": suite.name,
-            "repo_id": config.repo_id,
-            "scene_stream": DEMO_STREAM,
-            **({"success_rule": env.success_rule.name} if isinstance(env, AdroitPointCloudEnv) else {}),
-            "episode_seeds": result.seeds,
-            "rejected_seeds": failed,
-            "success_steps": result.success_steps,
-            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
-            "fps": suite.fps,
-            "frames": result.frames,
-            "seconds": round(seconds, 2),
-        }
+    with StagedDataset(config.root, overwrite=config.overwrite) as staged:
+        env = suite.make_env(config)
+        with contextlib.closing(env):
+            start = time.perf_counter()
+            dataset = staged.create(
+                repo_id=config.repo_id,
+                fps=suite.fps,
+                features=suite.features(env, config),
+                robot_type=suite.robot_type,
+                use_videos=False,
+                image_writer_threads=config.image_writer_threads,
+            )
+
+            def save(episode: Episode) -> None:
+                for frame in episode.frames:
+                    dataset.add_frame({**frame, "task": suite.task})
+                dataset.save_episode()
+
+            demos = collect_episodes(env, config, save)
+            staging = staged.finalize()
+            seconds = time.perf_counter() - start
+            info = {
+                "task": suite.task,
+                "suite": suite.name,
+                "repo_id": config.repo_id,
+                "scene_stream": DEMO_STREAM,
+                **({"success_rule": env.success_rule.name} if isinstance(env, AdroitPointCloudEnv) else {}),
+                "episode_seeds": demos.seeds,
+                "rejected_seeds": demos.rejected_seeds,
+                "success_steps": demos.success_steps,
+                "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+                "fps": suite.fps,
+                "frames": demos.frames,
+                "seconds": round(seconds, 2),
+            }
         (staging / COLLECTION_INFO_FILE).write_text(json.dumps(info, indent=2) + "\n")
-        _move_into_place(staging, root)
-        return result
-    finally:
-        env.close()
-        if dataset is not None:
-            # Flush the writer's buffers now: left to the garbage collector, they would write the
-            # buffered episode metadata into the staging directory after it has been removed.
-            with contextlib.suppress(Exception):
-                dataset.finalize()
-        shutil.rmtree(work, ignore_errors=True)
-
-
-def _move_into_place(staging: Path, root: Path) -> None:
-    """Rename the finished dataset to ``root``, replacing an old one only now (``--overwrite``).
-
-    SIGINT and SIGTERM wait until both renames are done: between them neither the old nor the new dataset is
-    at ``root``, and the cleanup of an interrupted run would delete the new one.
-    """
-    old = None
-    blocked = _block_interrupts()
-    try:
-        if root.exists():
-            old = root.with_name(f".{root.name}.old-{os.getpid()}")
-            root.rename(old)
-        staging.rename(root)
-    finally:
-        _unblock_interrupts(blocked)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
-_INTERRUPTS = (signal.SIGINT, signal.SIGTERM)
-
-
-def _block_interrupts() -> bool:
-    if threading.current_thread() is not threading.main_thread():
-        return False
-    signal.pthread_sigmask(signal.SIG_BLOCK, _INTERRUPTS)
-    return True
-
-
-def _unblock_interrupts(blocked: bool) -> None:
-    if blocked:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, _INTERRUPTS)
-
-
-def _interrupted(signum: int, frame: object) -> None:
-    """SIGINT/SIGTERM handler of the CLI: unwind through collect()'s cleanup, which no second signal cuts short."""
-    for sig in _INTERRUPTS:
-        signal.signal(sig, signal.SIG_IGN)
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+        root = staged.commit()
+    return CollectResult(
+        root=root,
+        task=suite.task,
+        episodes=len(demos.seeds),
+        frames=demos.frames,
+        seeds=demos.seeds,
+        failed_seeds=demos.rejected_seeds,
+        seconds=seconds,
+        simulated_frames=demos.simulated_frames,
+        success_steps=demos.success_steps,
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -477,45 +459,32 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``lerobot-pocketdp3-collect``."""
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    import datasets
 
-    datasets.disable_progress_bars()  # one "Map" bar per saved episode would bury ours
-    for sig in _INTERRUPTS:  # SIGTERM too (kill, a job scheduler): without a handler it skips the cleanup
-        signal.signal(sig, _interrupted)
-    try:
-        config = CollectConfig(
-            task=args.task,
-            root=args.root,
-            repo_id=args.repo_id,
-            episodes=args.episodes,
-            seed_start=args.seed_start,
-            max_retries=args.max_retries,
-            max_steps=args.max_steps,
-            min_success_steps=args.min_success_steps,
-            n_points=args.n_points,
-            image_size=args.image_size,
-            include_image=not args.no_image,
-            overwrite=args.overwrite,
-            progress=not args.no_progress,
+    def write() -> str:
+        result = collect(
+            CollectConfig(
+                task=args.task,
+                root=args.root,
+                repo_id=args.repo_id,
+                episodes=args.episodes,
+                seed_start=args.seed_start,
+                max_retries=args.max_retries,
+                max_steps=args.max_steps,
+                min_success_steps=args.min_success_steps,
+                n_points=args.n_points,
+                image_size=args.image_size,
+                include_image=not args.no_image,
+                overwrite=args.overwrite,
+                progress=not args.no_progress,
+            )
         )
-        result = collect(config)
-    except (ValueError, FileExistsError, CollectionError) as err:
-        print(f"lerobot-pocketdp3-collect: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as err:
-        name = str(err) or "SIGINT"
-        print(
-            f"lerobot-pocketdp3-collect: interrupted by {name}; no partial dataset was left at {args.root}",
-            file=sys.stderr,
+        return (
+            f"{result.task}: {result.episodes} episodes, {result.frames} frames in {result.seconds:.1f} s "
+            f"({result.frames_per_second:.1f} frames/s; {len(result.failed_seeds)} rejected: "
+            f"{result.failed_seeds}) -> {result.root}"
         )
-        return 128 + int(getattr(signal, name, signal.SIGINT))
-    print(
-        f"{result.task}: {result.episodes} episodes, {result.frames} frames in {result.seconds:.1f} s "
-        f"({result.frames_per_second:.1f} frames/s; {len(result.failed_seeds)} rejected: "
-        f"{result.failed_seeds}) -> {result.root}"
-    )
-    return 0
+
+    return run_cli("lerobot-pocketdp3-collect", args.root, write, (ValueError, FileExistsError, CollectionError))
 
 
 if __name__ == "__main__":

@@ -17,19 +17,17 @@ shape, camera file, box, N, stride), so ``lerobot-train --policy.depth_key=<key>
 whose saved preprocessor converts live depth on the robot with the same settings.
 
 Training on the copy is much faster than converting on the fly: LeRobot's reader decodes every depth frame of
-every training window from video, the copy decodes each frame once (docs/real_robot.md). The output
-is written to a hidden sibling directory and renamed into place when complete (atomic; Ctrl-C leaves nothing).
+every training window from video, the copy decodes each frame once (docs/real_robot.md). The output is
+written by :class:`lerobot_pocketdp3.dataset_writer.StagedDataset`: beside ``--out`` and renamed into place
+when complete, so an error, Ctrl-C or SIGTERM leaves nothing behind.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
-import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,6 +42,7 @@ from lerobot_pocketdp3.camera import (
     read_dataset_calibration,
 )
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
+from lerobot_pocketdp3.dataset_writer import StagedDataset, run_cli
 from lerobot_pocketdp3.depth import DepthToPointCloud, FrameCalibratedDepthToPointCloud, box_from_values
 
 __all__ = ["DEPTH_SOURCE_INFO_KEY", "ConvertResult", "convert", "main"]
@@ -92,9 +91,7 @@ def convert(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
-    out = Path(out).expanduser().resolve()
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} already exists; choose another --out or pass --overwrite")
+    staged = StagedDataset(out, overwrite=overwrite, option="--out")
     # Millimetres from the reader, as lerobot-train reads them: the same floats, hence the same points.
     src = LeRobotDataset(repo_id, root=root)
     features = src.meta.features
@@ -175,17 +172,12 @@ def convert(
         info = new_features[k].get("info") or {}
         new_features[k]["info"] = {n: info[n] for n in ("is_depth_map", CALIBRATION_INFO_KEY) if n in info}
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    staging = work / out.name
-    dst = None
     start = time.perf_counter()
-    try:
-        dst = LeRobotDataset.create(
+    with staged:
+        dst = staged.create(
             repo_id=out_repo_id,
             fps=src.fps,
             features=new_features,
-            root=staging,
             robot_type=src.meta.robot_type,
             use_videos=len(src.meta.video_keys) > 0,
         )
@@ -206,27 +198,15 @@ def convert(
                 bar.update(1)
         if episode_index is not None:
             dst.save_episode()
-        dst.finalize()
         # LeRobot keeps a feature's "info" only for videos: record the points' provenance in info.json.
-        info_path = staging / "meta" / "info.json"
+        info_path = staged.finalize() / "meta" / "info.json"
         info = json.loads(info_path.read_text())
         info["features"][OBS_POINTCLOUD].setdefault("info", {})[DEPTH_SOURCE_INFO_KEY] = source
         info_path.write_text(json.dumps(info, indent=4) + "\n")
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{time.time_ns()}")
-            out.rename(old)
-            staging.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            staging.rename(out)
-        return ConvertResult(
-            root=out, frames=len(src), episodes=src.meta.total_episodes, seconds=time.perf_counter() - start
-        )
-    finally:
-        if dst is not None:
-            with contextlib.suppress(Exception):
-                dst.finalize()
-        shutil.rmtree(work, ignore_errors=True)
+        root = staged.commit()
+    return ConvertResult(
+        root=root, frames=len(src), episodes=src.meta.total_episodes, seconds=time.perf_counter() - start
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -262,11 +242,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``lerobot-pocketdp3-convert``."""
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    import datasets
 
-    datasets.disable_progress_bars()
-    try:
+    def write() -> str:
         result = convert(
             args.root,
             args.repo_id,
@@ -283,16 +260,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             overwrite=args.overwrite,
             progress=not args.no_progress,
         )
-    except (ValueError, KeyError, FileExistsError, FileNotFoundError) as err:
-        print(f"lerobot-pocketdp3-convert: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("lerobot-pocketdp3-convert: interrupted; nothing was written", file=sys.stderr)
-        return 130
-    print(
-        f"{result['frames']} frames of {result['episodes']} episodes in {result['seconds']:.1f} s -> {result['root']}"
+        return (
+            f"{result['frames']} frames of {result['episodes']} episodes in {result['seconds']:.1f} s "
+            f"-> {result['root']}"
+        )
+
+    return run_cli(
+        "lerobot-pocketdp3-convert", args.out, write, (ValueError, KeyError, FileExistsError, FileNotFoundError)
     )
-    return 0
 
 
 if __name__ == "__main__":

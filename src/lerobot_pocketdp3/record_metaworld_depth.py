@@ -12,11 +12,14 @@ the camera's pose in the world) is stored with the depth feature in ``meta/info.
 ``--per-frame-calibration``, every frame carries LeRobot's ``observation.intrinsics.corner2`` (3, 3) and
 ``observation.extrinsics.corner2`` (4, 4, camera to world, OpenCV axes) instead and no camera file is written.
 
-Episodes follow DP3's protocol as :mod:`lerobot_pocketdp3.collect` does (scripted expert, 200 steps, kept when
-successful on >= 5 steps, *demo* scene stream). ``--check-frames K`` keeps the simulator's own metric depth of
-K frames and, once written, compares it with what LeRobot's reader decodes: the back-projected points of the
-same pixels (the codec's quantisation) and the clouds the depth step makes from both; the numbers go to
-``meta/pocketdp3_collection.json``. The dataset appears at ``--root`` only once complete.
+Episodes follow DP3's protocol, run by the collector's own
+:func:`lerobot_pocketdp3.collect.collect_episodes` (scripted expert, 200 steps, kept when successful on >= 5
+steps, *demo* scene stream). ``--check-frames K`` keeps the simulator's own metric depth of K frames and, once
+written, compares it with what LeRobot's reader decodes: the back-projected points of the same pixels (the
+codec's quantisation) and the clouds the depth step makes from both; the numbers go to
+``meta/pocketdp3_collection.json``. The dataset is written by
+:class:`lerobot_pocketdp3.dataset_writer.StagedDataset`: it appears at ``--root`` only once complete, and an
+error, Ctrl-C or SIGTERM leaves nothing behind.
 """
 
 from __future__ import annotations
@@ -25,17 +28,16 @@ import argparse
 import contextlib
 import json
 import logging
-import shutil
 import sys
-import tempfile
 import time
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from lerobot_pocketdp3.camera import CameraCalibration, frame_calibration_features, write_dataset_calibration
+from lerobot_pocketdp3.collect import COLLECTION_INFO_FILE, CollectConfig, CollectionError, Episode, collect_episodes
+from lerobot_pocketdp3.dataset_writer import StagedDataset, run_cli
 from lerobot_pocketdp3.envs.metaworld import ACTION_DIM, CONTROL_FPS, STATE_SITES, MetaWorldPointCloudEnv
 from lerobot_pocketdp3.envs.metaworld_tasks import get_task
 from lerobot_pocketdp3.envs.scenes import DEMO_STREAM
@@ -96,100 +98,84 @@ def record(
     progress: bool = True,
 ) -> dict:
     """Record ``episodes`` successful expert episodes at ``root``; returns the info written with them."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.feature_utils import build_dataset_frame
-    from tqdm import tqdm
 
     task = get_task(task).name
-    root = Path(root).expanduser().resolve()
-    if root.exists() and not overwrite:
-        raise FileExistsError(f"{root} already exists; choose another --root or pass --overwrite")
-    if episodes < 1 or max_steps < 2:
-        raise ValueError(f"need episodes >= 1 and max_steps >= 2, got {episodes} and {max_steps}")
-    root.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-", dir=root.parent))
-    staging = work / root.name
-    env = MetaWorldPointCloudEnv(
-        task,
-        episode_length=max_steps,
-        use_pixels=False,
-        terminate_on_success=False,
-        scene_stream=DEMO_STREAM,
-        use_depth=True,
-        depth_height=height,
-        depth_width=width,
+    config = CollectConfig(  # DP3's protocol, checked as the collector checks it
+        task=task,
+        root=root,
+        repo_id=repo_id,
+        episodes=episodes,
+        seed_start=seed_start,
+        max_retries=max_retries,
+        max_steps=max_steps,
+        min_success_steps=min_success_steps,
+        include_image=False,
+        overwrite=overwrite,
+        progress=progress,
     )
     features = _features(height, width, per_frame_calibration)
-    dataset = None
-    kept, rejected, success_steps = [], [], []
     checks: list[tuple[int, np.ndarray]] = []  # (dataset frame index, simulator depth in metres)
-    frames = 0
+    episode_checks: list[tuple[int, np.ndarray]] = []  # (frame index in the episode, ...) of the one rolled out
+    saved: list[int] = []  # frames of each saved episode
+
+    def depth_frame(obs: dict[str, np.ndarray], action: np.ndarray, t: int) -> dict:
+        """A frame as lerobot-record builds it from the robot's observation and action."""
+        if t == 0:
+            episode_checks.clear()
+        if len(checks) + len(episode_checks) < check_frames and t % 50 == 0:
+            episode_checks.append((t, obs["depth"][..., 0] / 1000.0))
+        values = dict(zip(STATE_NAMES, obs["agent_pos"].tolist(), strict=True))
+        values[f"{CAMERA}_depth"] = _depth_mm_uint16(obs["depth"])
+        return {
+            **build_dataset_frame(features, values, "observation"),
+            **(metaworld_depth_camera(env).frame_values(CAMERA) if per_frame_calibration else {}),
+            **build_dataset_frame(features, dict(zip(ACTION_NAMES, action.tolist(), strict=True)), "action"),
+        }
+
     start = time.perf_counter()
-    try:
-        dataset = LeRobotDataset.create(
-            repo_id=repo_id,
-            fps=CONTROL_FPS,
-            features=features,
-            root=staging,
-            robot_type="sawyer",
-            use_videos=True,
-            image_writer_threads=2,
+    with StagedDataset(root, overwrite=overwrite) as staged:
+        env = MetaWorldPointCloudEnv(
+            task,
+            episode_length=max_steps,
+            use_pixels=False,
+            terminate_on_success=False,
+            scene_stream=DEMO_STREAM,
+            use_depth=True,
+            depth_height=height,
+            depth_width=width,
         )
-        expert = env.make_expert()
-        seed = seed_start
-        with (
-            warnings.catch_warnings(),
-            tqdm(total=episodes, desc=f"{task} depth demos", unit="ep", disable=not progress) as bar,
-        ):
-            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
-            while len(kept) < episodes:
-                obs, _ = env.reset(seed=seed)
-                episode_checks = []
-                n_success = 0
-                for t in range(max_steps):
-                    action = np.clip(expert.get_action(env.expert_observation), -1.0, 1.0).astype(np.float32)
-                    values = dict(zip(STATE_NAMES, obs["agent_pos"].tolist(), strict=True))
-                    values[f"{CAMERA}_depth"] = _depth_mm_uint16(obs["depth"])
-                    frame = {
-                        **build_dataset_frame(features, values, "observation"),
-                        **(metaworld_depth_camera(env).frame_values(CAMERA) if per_frame_calibration else {}),
-                        **build_dataset_frame(
-                            features, dict(zip(ACTION_NAMES, action.tolist(), strict=True)), "action"
-                        ),
-                        "task": task,
-                    }
-                    if len(checks) + len(episode_checks) < check_frames and t % 50 == 0:
-                        episode_checks.append((frames + t, obs["depth"][..., 0] / 1000.0))
-                    dataset.add_frame(frame)
-                    obs, _, _, truncated, info = env.step(action)
-                    n_success = int(info["success_steps"])
-                    if truncated:
-                        break
-                if n_success >= min_success_steps:
-                    dataset.save_episode()
-                    frames += t + 1
-                    kept.append(seed)
-                    success_steps.append(n_success)
-                    checks.extend(episode_checks)
-                    bar.update(1)
-                else:
-                    dataset.clear_episode_buffer()
-                    rejected.append(seed)
-                    if len(rejected) > max_retries:
-                        raise RuntimeError(f"the expert for {task} failed {len(rejected)} episodes (seeds {rejected})")
-                seed += 1
-        calib = metaworld_depth_camera(env)
-        dataset.finalize()
+        with contextlib.closing(env):
+            dataset = staged.create(
+                repo_id=repo_id,
+                fps=CONTROL_FPS,
+                features=features,
+                robot_type="sawyer",
+                use_videos=True,
+                image_writer_threads=2,
+            )
+
+            def save(episode: Episode) -> None:
+                first = sum(saved)  # the dataset index of the episode's first frame
+                checks.extend((first + t, depth) for t, depth in episode_checks)
+                for frame in episode.frames:
+                    dataset.add_frame({**frame, "task": task})
+                dataset.save_episode()
+                saved.append(len(episode.frames))
+
+            demos = collect_episodes(env, config, save, depth_frame)
+            calib = metaworld_depth_camera(env)
+            staging = staged.finalize()
         if not per_frame_calibration:
             write_dataset_calibration(staging, DEPTH_KEY, calib)
         info = {
             "task": task,
             "repo_id": repo_id,
             "scene_stream": DEMO_STREAM,
-            "episode_seeds": kept,
-            "rejected_seeds": rejected,
-            "success_steps": success_steps,
-            "frames": frames,
+            "episode_seeds": demos.seeds,
+            "rejected_seeds": demos.rejected_seeds,
+            "success_steps": demos.success_steps,
+            "frames": demos.frames,
             "depth_key": DEPTH_KEY,
             "depth_resolution": [height, width],
             "calibration": "per-frame observation.intrinsics / observation.extrinsics"
@@ -200,21 +186,9 @@ def record(
         }
         if checks:
             info["depth_fidelity"] = _fidelity(staging, repo_id, calib, checks, env.row.box)
-        (staging / "meta" / "pocketdp3_collection.json").write_text(json.dumps(info, indent=2) + "\n")
-        if root.exists():
-            old = root.with_name(f".{root.name}.old-{time.time_ns()}")
-            root.rename(old)
-            staging.rename(root)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            staging.rename(root)
-        return info
-    finally:
-        env.close()
-        if dataset is not None:
-            with contextlib.suppress(Exception):
-                dataset.finalize()
-        shutil.rmtree(work, ignore_errors=True)
+        (staging / COLLECTION_INFO_FILE).write_text(json.dumps(info, indent=2) + "\n")
+        staged.commit()
+    return info
 
 
 def _fidelity(root: Path, repo_id: str, calib: CameraCalibration, checks: list[tuple[int, np.ndarray]], box) -> dict:
@@ -288,12 +262,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point ``python -m lerobot_pocketdp3.record_metaworld_depth``."""
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    import datasets
 
-    datasets.disable_progress_bars()
-    try:
+    def write() -> str:
         info = record(
             args.task,
             args.root,
@@ -308,14 +280,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             overwrite=args.overwrite,
             progress=not args.no_progress,
         )
-    except (ValueError, FileExistsError, RuntimeError) as err:
-        print(f"record_metaworld_depth: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("record_metaworld_depth: interrupted; nothing was written", file=sys.stderr)
-        return 130
-    print(json.dumps(info, indent=2))
-    return 0
+        return json.dumps(info, indent=2)
+
+    return run_cli("record_metaworld_depth", args.root, write, (ValueError, FileExistsError, CollectionError))
 
 
 if __name__ == "__main__":

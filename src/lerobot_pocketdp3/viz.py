@@ -15,13 +15,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from lerobot.utils.constants import OBS_IMAGE
+
+from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
 
 __all__ = ["load_frame", "main", "render_frame"]
 
 logger = logging.getLogger(__name__)
-
-POINTCLOUD_KEY = "observation.pointcloud"
-IMAGE_KEY = "observation.image"
 
 
 def load_frame(root: Path, repo_id: str, frame: int) -> tuple[np.ndarray, np.ndarray | None, str]:
@@ -31,13 +31,13 @@ def load_frame(root: Path, repo_id: str, frame: int) -> tuple[np.ndarray, np.nda
     dataset = LeRobotDataset(repo_id, root=root)
     if not 0 <= frame < len(dataset):
         raise ValueError(f"frame {frame} is out of range: the dataset at {root} has {len(dataset)} frames")
-    if POINTCLOUD_KEY not in dataset.features:
-        raise ValueError(f"the dataset at {root} has no {POINTCLOUD_KEY!r} feature: {sorted(dataset.features)}")
+    if OBS_POINTCLOUD not in dataset.features:
+        raise ValueError(f"the dataset at {root} has no {OBS_POINTCLOUD!r} feature: {sorted(dataset.features)}")
     item = dataset[frame]
-    points = np.asarray(item[POINTCLOUD_KEY], dtype=np.float32)
+    points = np.asarray(item[OBS_POINTCLOUD], dtype=np.float32)
     image = None
-    if IMAGE_KEY in item:
-        chw = np.asarray(item[IMAGE_KEY], dtype=np.float32)  # (3, H, W) in [0, 1]
+    if OBS_IMAGE in item:
+        chw = np.asarray(item[OBS_IMAGE], dtype=np.float32)  # (3, H, W) in [0, 1]
         image = (np.clip(chw.transpose(1, 2, 0), 0.0, 1.0) * 255).round().astype(np.uint8)
     title = f"{repo_id}  frame {frame}  (episode {int(item['episode_index'])}, step {int(item['frame_index'])})"
     return points, image, title
