@@ -248,6 +248,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--repo-id", required=True)
     p.add_argument("--seed-start", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument(
+        "--min-success-steps",
+        type=int,
+        default=5,
+        help="keep an episode only if it succeeded on at least this many steps (default 5)",
+    )
+    p.add_argument("--max-retries", type=int, default=20, help="failed expert episodes tolerated in all (default 20)")
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--check-frames", type=int, default=8, help="frames compared with the simulator's depth (default 8)")
@@ -273,6 +280,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             episodes=args.episodes,
             seed_start=args.seed_start,
             max_steps=args.max_steps,
+            min_success_steps=args.min_success_steps,
+            max_retries=args.max_retries,
             height=args.height,
             width=args.width,
             check_frames=args.check_frames,
