@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
-from lerobot_pocketdp3.dataset_writer import StagedDataset, run_cli
+from lerobot_pocketdp3.dataset_writer import StagedDataset, add_writer_arguments, run_cli
 from lerobot_pocketdp3.envs import adroit_tasks
 from lerobot_pocketdp3.envs.adroit import CONTROL_FPS as ADROIT_FPS
 from lerobot_pocketdp3.envs.adroit import AdroitPointCloudEnv
@@ -449,42 +449,27 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--n-points", type=int, default=512, help="points per cloud (default 512)")
     p.add_argument("--image-size", type=int, default=128, help="camera image side in pixels (default 128)")
     p.add_argument(
-        "--no-image", action="store_true", help="do not record observation.image (point cloud and state only)"
+        "--no-image",
+        dest="include_image",
+        action="store_false",
+        help="do not record observation.image (point cloud and state only)",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace --root if it exists")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_writer_arguments(p)
     return p
+
+
+def _write(args: argparse.Namespace) -> str:
+    result = collect(CollectConfig(**vars(args)))  # the options are named as the fields
+    return (
+        f"{result.task}: {result.episodes} episodes, {result.frames} frames in {result.seconds:.1f} s "
+        f"({result.frames_per_second:.1f} frames/s; {len(result.failed_seeds)} rejected: "
+        f"{result.failed_seeds}) -> {result.root}"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``lerobot-pocketdp3-collect``."""
-    args = _parser().parse_args(argv)
-
-    def write() -> str:
-        result = collect(
-            CollectConfig(
-                task=args.task,
-                root=args.root,
-                repo_id=args.repo_id,
-                episodes=args.episodes,
-                seed_start=args.seed_start,
-                max_retries=args.max_retries,
-                max_steps=args.max_steps,
-                min_success_steps=args.min_success_steps,
-                n_points=args.n_points,
-                image_size=args.image_size,
-                include_image=not args.no_image,
-                overwrite=args.overwrite,
-                progress=not args.no_progress,
-            )
-        )
-        return (
-            f"{result.task}: {result.episodes} episodes, {result.frames} frames in {result.seconds:.1f} s "
-            f"({result.frames_per_second:.1f} frames/s; {len(result.failed_seeds)} rejected: "
-            f"{result.failed_seeds}) -> {result.root}"
-        )
-
-    return run_cli("lerobot-pocketdp3-collect", args.root, write, (ValueError, FileExistsError, CollectionError))
+    return run_cli(_parser(), argv, _write, errors=(ValueError, FileExistsError, CollectionError))
 
 
 if __name__ == "__main__":

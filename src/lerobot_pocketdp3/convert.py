@@ -42,7 +42,7 @@ from lerobot_pocketdp3.camera import (
     read_dataset_calibration,
 )
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
-from lerobot_pocketdp3.dataset_writer import StagedDataset, run_cli
+from lerobot_pocketdp3.dataset_writer import StagedDataset, add_writer_arguments, run_cli
 from lerobot_pocketdp3.depth import DepthToPointCloud, FrameCalibratedDepthToPointCloud, box_from_values
 
 __all__ = ["DEPTH_SOURCE_INFO_KEY", "ConvertResult", "convert", "main"]
@@ -234,39 +234,21 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         help="metres per raw depth unit with per-frame calibration (default 0.001, millimetres)",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
-    p.add_argument("--no-progress", action="store_true")
+    add_writer_arguments(p, "--out")
     return p
+
+
+def _write(args: argparse.Namespace) -> str:
+    result = convert(**vars(args))  # the options are named as the arguments
+    return (
+        f"{result['frames']} frames of {result['episodes']} episodes in {result['seconds']:.1f} s -> {result['root']}"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``lerobot-pocketdp3-convert``."""
-    args = _parser().parse_args(argv)
-
-    def write() -> str:
-        result = convert(
-            args.root,
-            args.repo_id,
-            args.out,
-            args.out_repo_id,
-            depth_key=args.depth_key,
-            box=args.box,
-            camera_file=args.camera_file,
-            n_points=args.n_points,
-            pixel_stride=args.pixel_stride,
-            max_points_before_fps=args.max_points_before_fps,
-            keep_depth=args.keep_depth,
-            depth_scale=args.depth_scale,
-            overwrite=args.overwrite,
-            progress=not args.no_progress,
-        )
-        return (
-            f"{result['frames']} frames of {result['episodes']} episodes in {result['seconds']:.1f} s "
-            f"-> {result['root']}"
-        )
-
     return run_cli(
-        "lerobot-pocketdp3-convert", args.out, write, (ValueError, KeyError, FileExistsError, FileNotFoundError)
+        _parser(), argv, _write, target="out", errors=(ValueError, KeyError, FileExistsError, FileNotFoundError)
     )
 
 

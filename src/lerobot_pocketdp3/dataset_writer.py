@@ -18,6 +18,7 @@ cut it short), and every CLI reports errors and interrupts the same way.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import logging
 import shutil
@@ -25,7 +26,7 @@ import signal
 import sys
 import tempfile
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
@@ -33,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-__all__ = ["Interrupted", "StagedDataset", "check_target", "interrupts_unwind", "run_cli"]
+__all__ = ["Interrupted", "StagedDataset", "add_writer_arguments", "check_target", "interrupts_unwind", "run_cli"]
 
 logger = logging.getLogger(__name__)
 
@@ -210,33 +211,43 @@ def interrupts_unwind() -> Iterator[None]:
             signal.signal(sig, handler)
 
 
+def add_writer_arguments(parser: argparse.ArgumentParser, target_option: str = "--root") -> None:
+    """Add the options every dataset-writing command has: ``--overwrite`` and ``--no-progress`` (``progress``)."""
+    parser.add_argument("--overwrite", action="store_true", help=f"replace {target_option} if it exists")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+
+
 def run_cli(
-    prog: str,
-    target: str | Path,
-    write: Callable[[], str],
+    parser: argparse.ArgumentParser,
+    argv: Sequence[str] | None,
+    write: Callable[[argparse.Namespace], str],
+    *,
+    target: str = "root",
     errors: tuple[type[BaseException], ...] = (ValueError, FileExistsError),
 ) -> int:
-    """Run ``write`` as the body of a dataset-writing console command; returns its exit status.
+    """Parse ``argv`` and run ``write(args)`` as a dataset-writing console command; returns its exit status.
 
     Sets up INFO logging and silences the per-episode progress bars of ``datasets``. On success prints the
     summary ``write`` returns and gives 0; an exception of ``errors`` prints ``<prog>: error: <message>`` and
-    gives 2; SIGINT, SIGTERM or Ctrl-C print that nothing partial was left at ``target`` and give 128 + the
-    signal's number.
+    gives 2; SIGINT, SIGTERM or Ctrl-C print that nothing partial was left at the target (the option
+    ``args.<target>``) and give 128 + the signal's number.
     """
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     import datasets
 
     datasets.disable_progress_bars()  # one "Map" bar per saved episode would bury ours
     with interrupts_unwind():
         try:
-            summary = write()
+            summary = write(args)
         except errors as err:
-            print(f"{prog}: error: {err}", file=sys.stderr)
+            print(f"{parser.prog}: error: {err}", file=sys.stderr)
             return 2
         except KeyboardInterrupt as err:
             signum = err.signum if isinstance(err, Interrupted) else signal.SIGINT
             print(
-                f"{prog}: interrupted by {signal.Signals(signum).name}; no partial dataset was left at {target}",
+                f"{parser.prog}: interrupted by {signal.Signals(signum).name}; no partial dataset was left at "
+                f"{getattr(args, target)}",
                 file=sys.stderr,
             )
             return 128 + int(signum)

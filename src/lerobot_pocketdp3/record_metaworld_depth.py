@@ -37,7 +37,7 @@ import numpy as np
 
 from lerobot_pocketdp3.camera import CameraCalibration, frame_calibration_features, write_dataset_calibration
 from lerobot_pocketdp3.collect import COLLECTION_INFO_FILE, CollectConfig, CollectionError, Episode, collect_episodes
-from lerobot_pocketdp3.dataset_writer import StagedDataset, run_cli
+from lerobot_pocketdp3.dataset_writer import StagedDataset, add_writer_arguments, run_cli
 from lerobot_pocketdp3.envs.metaworld import ACTION_DIM, CONTROL_FPS, STATE_SITES, MetaWorldPointCloudEnv
 from lerobot_pocketdp3.envs.metaworld_tasks import get_task
 from lerobot_pocketdp3.envs.scenes import DEMO_STREAM
@@ -263,35 +263,17 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="store observation.intrinsics/extrinsics.corner2 in every frame instead of a camera file",
     )
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
+    add_writer_arguments(p)
     return p
+
+
+def _write(args: argparse.Namespace) -> str:
+    return json.dumps(record(**vars(args)), indent=2)  # the options are named as the arguments
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``python -m lerobot_pocketdp3.record_metaworld_depth``."""
-    args = _parser().parse_args(argv)
-
-    def write() -> str:
-        info = record(
-            args.task,
-            args.root,
-            args.repo_id,
-            episodes=args.episodes,
-            seed_start=args.seed_start,
-            max_steps=args.max_steps,
-            min_success_steps=args.min_success_steps,
-            max_retries=args.max_retries,
-            height=args.height,
-            width=args.width,
-            check_frames=args.check_frames,
-            per_frame_calibration=args.per_frame_calibration,
-            overwrite=args.overwrite,
-            progress=not args.no_progress,
-        )
-        return json.dumps(info, indent=2)
-
-    return run_cli("record_metaworld_depth", args.root, write, (ValueError, FileExistsError, CollectionError))
+    return run_cli(_parser(), argv, _write, errors=(ValueError, FileExistsError, CollectionError))
 
 
 if __name__ == "__main__":
