@@ -1,4 +1,5 @@
-"""Expert demo collection into a LeRobotDataset, its failure modes, and the PNG picture."""
+"""Expert demo collection into a LeRobotDataset, its failure modes, and the PNG picture (interrupts, --overwrite
+and an existing --root: test_dataset_writer, for all three writers)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,6 @@ import json
 import numpy as np
 import pytest
 
-from lerobot_pocketdp3 import collect as collect_mod
 from lerobot_pocketdp3.collect import COLLECTION_INFO_FILE, CollectConfig, CollectionError, collect, main
 
 # coffee-button-v3's expert succeeds from step ~30-40, so 50-step episodes pass DP3's 5-step filter.
@@ -77,15 +77,6 @@ def test_collection_without_images(tmp_path, monkeypatch):
     assert json.loads((root / COLLECTION_INFO_FILE).read_text())["episode_seeds"] == [5]
 
 
-def test_existing_target_is_refused(tmp_path, capsys):
-    root = tmp_path / "ds"
-    root.mkdir()
-    with pytest.raises(FileExistsError, match="--overwrite"):
-        collect(CollectConfig(task=TASK, root=root, repo_id="local/x", progress=False))
-    code = main(["--task", TASK, "--root", str(root), "--repo-id", "local/x", "--no-progress"])
-    assert code == 2 and "already exists" in capsys.readouterr().err
-
-
 def test_unknown_task_is_a_clear_cli_error(tmp_path, capsys):
     code = main(["--task", "coffee-buton-v3", "--root", str(tmp_path / "d"), "--repo-id", "local/x"])
     assert code == 2
@@ -101,30 +92,6 @@ def test_expert_that_keeps_failing_gives_up_naming_the_task(tmp_path, monkeypatc
     with pytest.raises(CollectionError, match=rf"expert for {TASK} failed 2 episodes \(seeds \[0, 1\]"):
         collect(config)
     assert not root.exists() and leftovers(tmp_path) == []
-
-
-def test_interrupted_overwrite_keeps_the_old_dataset(tmp_path, monkeypatch):
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    root = tmp_path / "ds"
-    root.mkdir()
-    (root / "old-marker").write_text("old")
-    calls = []
-    real = collect_mod.run_expert_episode
-
-    def interrupted(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(collect_mod, "run_expert_episode", interrupted)
-    config = CollectConfig(
-        task=TASK, episodes=2, max_steps=STEPS, root=root, repo_id="local/x", overwrite=True, progress=False
-    )
-    with pytest.raises(KeyboardInterrupt):
-        collect(config)
-    assert sorted(p.name for p in root.iterdir()) == ["old-marker"]
-    assert leftovers(tmp_path) == []
 
 
 def test_viz_writes_png(dataset_dir, tmp_path, capsys):

@@ -13,6 +13,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from lerobot_pocketdp3 import collect as collect_mod
@@ -224,3 +225,35 @@ def test_existing_target_is_refused_naming_it(writer, depth_source, tmp_path, ca
     assert module.main(argv(target, depth_source)) == 2
     assert f"error: {target} already exists" in capsys.readouterr().err
     assert hidden(tmp_path) == [] and list(target.iterdir()) == []
+
+
+def test_a_signal_during_the_move_waits_until_the_new_dataset_is_in_place(tmp_path, monkeypatch):
+    """SIGINT sent between the two renames of an overwrite: without holding it off, the unwinding cleanup
+    would delete the new dataset with the old one already moved away, leaving nothing at the target."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_pocketdp3.dataset_writer import Interrupted, StagedDataset, interrupts_unwind
+
+    target = tmp_path / "ds"
+    target.mkdir()
+    (target / "old-marker").write_text("old")
+    real_rename = Path.rename
+
+    def rename(self, to):
+        moved = real_rename(self, to)
+        if self == target:  # the old dataset is out of the way, the new one not yet in place
+            os.kill(os.getpid(), signal.SIGINT)
+        return moved
+
+    monkeypatch.setattr(Path, "rename", rename)
+    with pytest.raises(Interrupted), interrupts_unwind(), StagedDataset(target, overwrite=True) as staged:
+        dataset = staged.create(
+            repo_id=REPO, fps=10, features={"x": {"dtype": "float32", "shape": (1,), "names": None}}, use_videos=False
+        )
+        for _ in range(2):
+            dataset.add_frame({"x": np.zeros(1, np.float32), "task": "t"})
+        dataset.save_episode()
+        staged.commit()
+        pytest.fail("the signal was not raised once the move was done")
+    assert len(LeRobotDataset(REPO, root=target)) == 2 and not (target / "old-marker").exists()
+    assert hidden(tmp_path) == []

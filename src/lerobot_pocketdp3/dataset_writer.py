@@ -122,7 +122,7 @@ class StagedDataset:
         """Finalize and rename the dataset to ``target`` (replacing an old one with ``overwrite``); returns it.
 
         SIGINT and SIGTERM are held off during the renames only: between them neither the old nor the new
-        dataset is at ``target``. A signal that arrives then is raised once both are done.
+        dataset is at ``target``. A signal that arrives then is delivered once both are done.
         """
         self.finalize()
         with _interrupts_held():
@@ -166,15 +166,26 @@ def _remove(path: Path | None) -> None:
 
 @contextlib.contextmanager
 def _interrupts_held() -> Iterator[None]:
-    """Hold SIGINT and SIGTERM back (in the main thread; elsewhere Python never runs signal handlers)."""
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    """Defer SIGINT and SIGTERM until the block is done, then deliver the first that came to the usual handler.
+
+    Python-level handlers, not a signal mask: a mask of the main thread would not hold back a signal sent to
+    the process, which the kernel then hands to another thread (LeRobot's image writer, torch's workers).
+    Outside the main thread, where no handler can be set, this does nothing.
+    """
+    previous = {sig: signal.getsignal(sig) for sig in INTERRUPTS}
+    if threading.current_thread() is not threading.main_thread() or None in previous.values():
         yield
         return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, INTERRUPTS)
+    arrived: list[int] = []
+    for sig in INTERRUPTS:
+        signal.signal(sig, lambda signum, frame: arrived.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if arrived:
+            signal.raise_signal(arrived[0])
 
 
 class Interrupted(KeyboardInterrupt):
