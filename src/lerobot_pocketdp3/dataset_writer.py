@@ -78,7 +78,6 @@ class StagedDataset:
     def __init__(self, target: str | Path, *, overwrite: bool = False, option: str = "--root") -> None:
         self.target = Path(target).expanduser().resolve()
         self.overwrite = overwrite
-        self.option = option
         check_target(self.target, overwrite, option)
         self.dataset: LeRobotDataset | None = None
         self._work: Path | None = None
@@ -138,15 +137,17 @@ class StagedDataset:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        if self.dataset is not None:
-            # Stop the image writer and flush buffered metadata now: left to the garbage collector, they
-            # would write into the staging directory after it has been removed.
-            with contextlib.suppress(Exception):
-                self.dataset.finalize()
-        if exc_type is None and not self._committed:
-            logger.warning("the dataset for %s was not committed; its staging directory is removed", self.target)
-        _remove(self._work)
-        self._work = None
+        try:
+            if self.dataset is not None:
+                # Stop the image writer and flush buffered metadata now: left to the garbage collector, they
+                # would write into the staging directory after it has been removed.
+                with contextlib.suppress(Exception):
+                    self.dataset.finalize()
+            if exc_type is None and not self._committed:
+                logger.warning("the dataset for %s was not committed; its staging directory is removed", self.target)
+        finally:
+            _remove(self._work)
+            self._work = None
 
 
 def _remove(path: Path | None) -> None:
