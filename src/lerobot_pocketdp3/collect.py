@@ -58,11 +58,8 @@ from lerobot_pocketdp3.envs import adroit_tasks
 from lerobot_pocketdp3.envs.adroit import CONTROL_FPS as ADROIT_FPS
 from lerobot_pocketdp3.envs.adroit import AdroitPointCloudEnv
 from lerobot_pocketdp3.envs.metaworld import (
-    ACTION_DIM,
     CONTROL_FPS,
     OBS_POINTCLOUD,
-    STATE_DIM,
-    STATE_SITES,
     MetaWorldPointCloudEnv,
 )
 from lerobot_pocketdp3.envs.metaworld_tasks import get_task
@@ -76,7 +73,6 @@ __all__ = [
     "Episode",
     "Suite",
     "collect",
-    "dataset_features",
     "main",
     "run_expert_episode",
 ]
@@ -137,30 +133,18 @@ class Suite:
 
     def make_env(self, config: CollectConfig) -> MetaWorldPointCloudEnv | AdroitPointCloudEnv:
         """The env of a collection run: demonstration scenes, whole episodes (no early termination)."""
-        if self.name == "adroit":
-            return AdroitPointCloudEnv(
-                self.task,
-                n_points=config.n_points,
-                image_size=config.image_size,
-                episode_length=config.max_steps,
-                use_pixels=config.include_image,
-                scene_stream=DEMO_STREAM,
-            )
-        return MetaWorldPointCloudEnv(
+        env_class = AdroitPointCloudEnv if self.name == "adroit" else MetaWorldPointCloudEnv
+        return env_class.for_demonstrations(
             self.task,
             n_points=config.n_points,
             image_size=config.image_size,
             episode_length=config.max_steps,
             use_pixels=config.include_image,
-            terminate_on_success=False,
-            scene_stream=DEMO_STREAM,
         )
 
     def features(self, env: MetaWorldPointCloudEnv | AdroitPointCloudEnv, config: CollectConfig) -> dict[str, dict]:
-        """The LeRobotDataset feature spec of the run."""
-        if isinstance(env, AdroitPointCloudEnv):
-            return env.dataset_features(config.include_image)
-        return dataset_features(config.n_points, config.image_size, config.include_image)
+        """The LeRobotDataset feature spec of the run: the env's."""
+        return env.dataset_features(config.include_image)
 
 
 @dataclass(frozen=True)
@@ -237,27 +221,6 @@ class CollectResult:
     def frames_per_second(self) -> float:
         """Kept frames per second of wall time (simulation, rendering, point clouds and writing)."""
         return self.frames / self.seconds if self.seconds > 0 else float("nan")
-
-
-def dataset_features(n_points: int = 512, image_size: int = 128, include_image: bool = True) -> dict[str, dict]:
-    """The LeRobotDataset feature spec of a collection."""
-    features = {
-        OBS_POINTCLOUD: {"dtype": "float32", "shape": (n_points, 3), "names": ["points", "xyz"]},
-        OBS_STATE_KEY: {
-            "dtype": "float32",
-            "shape": (STATE_DIM,),
-            "names": [f"{site}.{axis}" for site in STATE_SITES for axis in "xyz"],
-        },
-        OBS_IMAGE_KEY: {
-            "dtype": "image",
-            "shape": (image_size, image_size, 3),
-            "names": ["height", "width", "channels"],
-        },
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["dx", "dy", "dz", "gripper"]},
-    }
-    if not include_image:
-        del features[OBS_IMAGE_KEY]
-    return features
 
 
 def run_expert_episode(

@@ -323,25 +323,27 @@ class PocketDP3Config(PreTrainedConfig):
 
     # ---- the depth step ------------------------------------------------------------------------------
 
+    def depth_settings_values(self) -> dict[str, Any]:
+        """The depth step's settings from the `depth_<name>` fields, under the step's names
+        (:data:`lerobot_pocketdp3.depth.SAVED_SETTINGS`; the camera and the depth scale travel on their own)."""
+        from .depth import SAVED_SETTINGS
+
+        return {name: getattr(self, f"depth_{name}") for name in SAVED_SETTINGS}
+
     def _check_depth_fields(self) -> None:
         if self.depth_key is None:
             return
         from .camera import CameraCalibration
-        from .depth import box_from_values
-        from .pointcloud import DEPTH_UNITS
+        from .depth import PointCloudSettings
 
         if self.depth_box is not None:  # None: taken from a converted dataset, else refused by validate_features
             self.depth_box = tuple(float(v) for v in self.depth_box)
-            box_from_values(self.depth_box)
-        if self.depth_float_unit not in DEPTH_UNITS:
-            raise ValueError(f"`depth_float_unit` must be one of {sorted(DEPTH_UNITS)}, got {self.depth_float_unit=}")
-        for name in ("depth_n_points", "depth_pixel_stride", "depth_max_points_before_fps", "depth_min_points"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"`{name}` must be a positive integer, got {name}={value!r}")
-        height = self.depth_fps_search_height
-        if height is not None and (not isinstance(height, int) or height <= 0):
-            raise ValueError(f"`depth_fps_search_height` must be None or a positive integer, got {height=}")
+        try:
+            PointCloudSettings.from_values(self.depth_settings_values(), depth_scale=self.depth_scale)
+        except ValueError as err:  # the settings name the step's fields: name the config's, depth_<name>
+            name, _, rest = str(err).partition(" ")
+            name = name if name.startswith("depth_") else f"depth_{name}"
+            raise ValueError(f"`{name}` {rest}" if hasattr(self, name) else str(err)) from err
         if self.depth_camera is None and self.depth_camera_file:
             self.depth_camera = CameraCalibration.load(self.depth_camera_file).to_dict()
         if self.depth_camera is not None:
@@ -365,19 +367,17 @@ class PocketDP3Config(PreTrainedConfig):
                     f"give a camera file or per-frame calibration keys, not both; got "
                     f"{self.depth_camera_file=} and {self.depth_intrinsics_key=}"
                 )
-        if self.depth_scale is not None:
-            if not self.depth_scale > 0:
-                raise ValueError(f"`depth_scale` must be positive metres per raw unit, got {self.depth_scale=}")
-            if self.depth_camera is not None:
-                raise ValueError(
-                    f"`depth_scale` is for per-frame calibration; the camera file has its own, got {self.depth_scale=}"
-                )
+        if self.depth_scale is not None and self.depth_camera is not None:
+            raise ValueError(
+                f"`depth_scale` is for per-frame calibration; the camera file has its own, got {self.depth_scale=}"
+            )
 
     def set_dataset_feature_metadata(self, features: dict[str, dict]) -> None:
         """Called by LeRobot's make_policy with the dataset's features: takes the depth camera's calibration."""
         if self.depth_key is None:
             return
         from .camera import CameraCalibration, read_dataset_calibration
+        from .depth import BAKED_SETTINGS
 
         if self.depth_key in features:  # depth frames: the step converts them while training
             if self.depth_camera is None:
@@ -396,19 +396,15 @@ class PocketDP3Config(PreTrainedConfig):
                 f"`depth_key={self.depth_key!r}` is not a feature of the dataset, and its point clouds (if any) "
                 f"were not converted from it; the dataset's features are {sorted(features)}"
             )
-        baked = {
-            "depth_box": tuple(source["box"]),
-            "depth_n_points": source["n_points"],
-            "depth_pixel_stride": source["pixel_stride"],
-            "depth_max_points_before_fps": source["max_points_before_fps"],
-        }
+        baked = {name: source[name] for name in BAKED_SETTINGS}
+        baked["box"] = tuple(float(v) for v in baked["box"])
+        if self.depth_box is not None and tuple(self.depth_box) != baked["box"]:
+            raise ValueError(
+                f"the dataset's points were made with depth_box={list(baked['box'])}, not "
+                f"{list(self.depth_box)}: drop --policy.depth_box or convert again"
+            )
         for name, value in baked.items():
-            if name == "depth_box" and self.depth_box is not None and tuple(self.depth_box) != value:
-                raise ValueError(
-                    f"the dataset's points were made with depth_box={list(value)}, not "
-                    f"{list(self.depth_box)}: drop --policy.depth_box or convert again"
-                )
-            setattr(self, name, value)
+            setattr(self, f"depth_{name}", value)
         if "camera" not in source:  # made with per-frame calibration: the live depth step uses it too
             self.depth_intrinsics_key, self.depth_extrinsics_key = source["intrinsics_key"], source["extrinsics_key"]
             self.depth_scale = source.get("depth_scale")

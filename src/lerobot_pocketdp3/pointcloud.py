@@ -1,7 +1,9 @@
 """Depth image -> world-frame point cloud of a fixed size.
 
 This module knows no simulator: it serves MuJoCo scenes (MetaWorld, Adroit, ...) and real depth
-cameras alike. The pipeline has three public stages so that a benchmark can time each one:
+cameras alike. The settings that pick the stages' parameters and the one converter that runs them are
+:class:`lerobot_pocketdp3.depth.PointCloudSettings` and :class:`lerobot_pocketdp3.depth.DepthToPointCloud`. The
+stages are public so that a benchmark can time each one:
 
 1. :func:`depth_to_world_points` back-projects a metric depth image (H, W) through pinhole
    intrinsics and a camera pose into world points (M, 3);
@@ -37,7 +39,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,7 +48,6 @@ __all__ = [
     "CameraIntrinsics",
     "CameraPose",
     "CropBox",
-    "PointCloudPipeline",
     "DEPTH_UNITS",
     "BoxWindows",
     "camera_rays",
@@ -238,39 +238,6 @@ def crop_to_box(points: NDArray, box: CropBox) -> FloatArray:
     high = np.asarray(box.high, dtype=np.float32)
     inside = np.all((pts >= low) & (pts <= high), axis=1)
     return pts[inside]
-
-
-def _world_points_in_box(
-    depth: NDArray,
-    intrinsics: CameraIntrinsics,
-    pose: CameraPose,
-    box: CropBox,
-    rays: FloatArray,
-    windows: BoxWindows | None = None,
-) -> FloatArray:
-    """``crop_to_box(depth_to_world_points(depth, ...), box)`` in one pass: the same (K, 3) array.
-
-    Without ``windows`` every pixel is transformed (the valid ones are nearly all of them in a simulator frame),
-    and one mask, valid depth and inside the box, selects the rows: one gather instead of three. With the
-    :class:`BoxWindows` of the same rays, pose and box, only the pixels whose depth lies in their window are
-    transformed (a real camera's frame, where most pixels see the room around the box). The per-pixel products
-    and the (rows, 3) @ (3, 3) product are those of the two-stage path, so the values are the same.
-    """
-    d = np.asarray(depth)
-    _check_depth(d, intrinsics)
-    d = d.astype(np.float32, copy=False)
-    if windows is not None:
-        points, depths = windows.back_project(d)
-        return np.compress(windows.inside(points, depths), points, axis=0)
-    rot = pose.rotation_array.astype(np.float32)
-    pos = pose.position_array.astype(np.float32)
-    with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf pixels are transformed too, then masked out
-        world = (rays * d[..., None]).reshape(-1, 3) @ rot.T + pos  # (H*W, 3)
-    x, y, z = world[:, 0], world[:, 1], world[:, 2]
-    (lx, ly, lz), (hx, hy, hz) = np.float32(box.low), np.float32(box.high)
-    keep = (x >= lx) & (x <= hx) & (y >= ly) & (y <= hy) & (z >= lz) & (z <= hz)
-    keep &= ((d > 0) & (d < np.inf)).reshape(-1)  # valid depth: finite and positive
-    return world[keep]
 
 
 _WINDOW_MARGIN = 2.0**-18
@@ -476,73 +443,6 @@ def sample_fixed_size(
     return pts[np.arange(n_points) % k]
 
 
-@dataclass(frozen=True)
-class PointCloudPipeline:
-    """Depth (H, W) -> (n_points, 3) float32 world points: back-project, crop, sample.
-
-    The per-pixel rays and the box's depth windows (:class:`BoxWindows`) are computed once per pipeline. The
-    stages are the module-level functions, so a benchmark can time them one by one. ``fps_tree_height`` picks
-    the FPS start point (its KD-tree's first point) and ``fps_search_height`` the tree the search runs on (None:
-    the same; 4 is faster on a few thousand points and gives the same points up to float32 ties:
-    :func:`farthest_point_sampling`).
-    """
-
-    intrinsics: CameraIntrinsics
-    pose: CameraPose
-    box: CropBox
-    n_points: int = 512
-    min_points: int = DEFAULT_MIN_POINTS
-    fps_tree_height: int = 7
-    fps_search_height: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.n_points <= 0:
-            raise ValueError(f"n_points must be positive, got {self.n_points}")
-        if self.min_points < 1:
-            raise ValueError(f"min_points must be at least 1, got {self.min_points}")
-        for name in ("fps_tree_height", "fps_search_height"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ValueError(f"{name} must be at least 1, got {value}")
-
-    @cached_property
-    def rays(self) -> FloatArray:
-        """(H, W, 3) float32 camera-frame rays at unit depth."""
-        return camera_rays(self.intrinsics)
-
-    @cached_property
-    def windows(self) -> BoxWindows:
-        """Each pixel's depths that can land in the box (:class:`BoxWindows`), built on first use."""
-        return BoxWindows.build(self.rays, self.pose, self.box)
-
-    def world_points(self, depth: NDArray) -> FloatArray:
-        """Stage 1: (H, W) depth -> (M, 3) world points."""
-        return depth_to_world_points(depth, self.intrinsics, self.pose, self.rays)
-
-    def crop(self, points: NDArray) -> FloatArray:
-        """Stage 2: (M, 3) -> (K, 3) points inside the box."""
-        return crop_to_box(points, self.box)
-
-    def sample(self, points: NDArray) -> FloatArray:
-        """Stage 3: (K, 3) -> (n_points, 3) by farthest point sampling and the few-points rule."""
-        return sample_fixed_size(
-            points,
-            self.n_points,
-            min_points=self.min_points,
-            box=self.box,
-            h=self.fps_tree_height,
-            search_h=self.fps_search_height,
-        )
-
-    def world_points_in_box(self, depth: NDArray) -> FloatArray:
-        """Stages 1 and 2 fused: (H, W) depth -> (K, 3), the same array as ``crop(world_points(depth))``."""
-        return _world_points_in_box(depth, self.intrinsics, self.pose, self.box, self.rays, self.windows)
-
-    def __call__(self, depth: NDArray) -> FloatArray:
-        """(H, W) metric depth -> (n_points, 3) float32 world points."""
-        return self.sample(self.world_points_in_box(depth))
-
-
 # -- Real depth cameras: units and cheap reductions before farthest point sampling -----------------
 
 DEPTH_UNITS: dict[str, float] = {"m": 1.0, "mm": 1e-3}
@@ -617,3 +517,11 @@ def thin_points(points: NDArray, max_points: int) -> NDArray:
         return points
     idx = (np.arange(max_points, dtype=np.int64) * k) // max_points
     return points[idx]
+
+
+def __getattr__(name: str):
+    if name == "PointCloudPipeline":  # moved: the converter of lerobot_pocketdp3.depth runs the stages
+        from lerobot_pocketdp3.depth import PointCloudPipeline
+
+        return PointCloudPipeline
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

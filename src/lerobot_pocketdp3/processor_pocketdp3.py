@@ -17,6 +17,7 @@ from lerobot.processor import (
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
 from .configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
+from .depth import SAVED_SETTINGS
 
 logger = logging.getLogger(__name__)
 
@@ -70,11 +71,12 @@ class DepthToPointCloudStep(ObservationProcessorStep):
 
     def __post_init__(self) -> None:
         from .camera import CameraCalibration
-        from .depth import DepthToPointCloud, FrameCalibratedDepthToPointCloud, box_from_values
+        from .depth import DepthToPointCloud, PointCloudSettings
 
         if not self.depth_key:
             raise ValueError("DepthToPointCloudStep needs `depth_key`, the depth observation to convert")
         self.box = [float(v) for v in self.box]
+        values = {name: getattr(self, name) for name in SAVED_SETTINGS}
         if self.per_frame:
             if not (self.intrinsics_key and self.extrinsics_key):
                 raise ValueError(
@@ -86,18 +88,9 @@ class DepthToPointCloudStep(ObservationProcessorStep):
                     f"DepthToPointCloudStep for {self.depth_key!r}: give a camera file (`camera`) or "
                     f"per-frame calibration keys, not both; got {self.intrinsics_key=}"
                 )
-            self.converter = FrameCalibratedDepthToPointCloud(
-                box=box_from_values(self.box),
-                n_points=self.n_points,
-                pixel_stride=self.pixel_stride,
-                max_points_before_fps=self.max_points_before_fps,
-                float_unit=self.float_unit,
-                min_points=self.min_points,
-                depth_scale=1e-3 if self.depth_scale is None else float(self.depth_scale),
-                name=self.depth_key,
-                intrinsics_name=self.intrinsics_key,
-                extrinsics_name=self.extrinsics_key,
-                fps_search_height=self.fps_search_height,
+            settings = PointCloudSettings.from_values(values, depth_scale=self.depth_scale)
+            self.converter = DepthToPointCloud(
+                settings, name=self.depth_key, intrinsics_name=self.intrinsics_key, extrinsics_name=self.extrinsics_key
             )
             return
         if not self.camera:
@@ -107,33 +100,19 @@ class DepthToPointCloudStep(ObservationProcessorStep):
                 f"`depth_scale` is for per-frame calibration; the camera file of {self.depth_key!r} "
                 f"has its own, got {self.depth_scale=}"
             )
-        self.converter = DepthToPointCloud(
-            calibration=CameraCalibration.from_dict(self.camera, source=f"the camera of {self.depth_key!r}"),
-            box=box_from_values(self.box),
-            n_points=self.n_points,
-            pixel_stride=self.pixel_stride,
-            max_points_before_fps=self.max_points_before_fps,
-            float_unit=self.float_unit,
-            min_points=self.min_points,
-            name=self.depth_key,
-            fps_search_height=self.fps_search_height,
-        )
+        calibration = CameraCalibration.from_dict(self.camera, source=f"the camera of {self.depth_key!r}")
+        settings = PointCloudSettings.from_values(values, **PointCloudSettings.camera_values(calibration))
+        self.converter = DepthToPointCloud(settings, name=self.depth_key, camera=calibration.serial or "")
 
     @classmethod
     def from_config(cls, config: PocketDP3Config) -> "DepthToPointCloudStep":
         return cls(
             depth_key=config.depth_key,
             camera=dict(config.depth_camera or {}),
-            box=list(config.depth_box or ()),
-            n_points=config.depth_n_points,
-            pixel_stride=config.depth_pixel_stride,
-            max_points_before_fps=config.depth_max_points_before_fps,
-            float_unit=config.depth_float_unit,
-            min_points=config.depth_min_points,
+            **{name: value for name, value in config.depth_settings_values().items() if value is not None},
             intrinsics_key=config.depth_intrinsics_key or "",
             extrinsics_key=config.depth_extrinsics_key or "",
             depth_scale=config.depth_scale,
-            fps_search_height=config.depth_fps_search_height,
         )
 
     @property
@@ -179,18 +158,10 @@ class DepthToPointCloudStep(ObservationProcessorStep):
         return [self.depth_key, *((self.intrinsics_key, self.extrinsics_key) if self.per_frame else ())]
 
     def get_config(self) -> dict[str, Any]:
+        values = self.converter.settings.to_values()
+        search_height = values.pop("fps_search_height")
         return (
-            {
-                "depth_key": self.depth_key,
-                "camera": self.camera,
-                "box": list(self.box),
-                "n_points": self.n_points,
-                "pixel_stride": self.pixel_stride,
-                "max_points_before_fps": self.max_points_before_fps,
-                "float_unit": self.float_unit,
-                "min_points": self.min_points,
-                "keep_depth": self.keep_depth,
-            }
+            {"depth_key": self.depth_key, "camera": self.camera, **values, "keep_depth": self.keep_depth}
             | (  # per-frame calibration only: a camera-file step saves what it always saved
                 {
                     "intrinsics_key": self.intrinsics_key,
@@ -200,7 +171,7 @@ class DepthToPointCloudStep(ObservationProcessorStep):
                 if self.per_frame
                 else {}
             )
-            | ({"fps_search_height": self.fps_search_height} if self.fps_search_height is not None else {})
+            | ({"fps_search_height": search_height} if search_height is not None else {})
         )
 
     def transform_features(

@@ -31,51 +31,40 @@ LeRobot's async (forkserver) vector envs. With LeRobot: ``--env.type=adroit_poin
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field  # noqa: E402
-from typing import Any, ClassVar  # noqa: E402
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
-from lerobot.envs.configs import EnvConfig  # noqa: E402
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
+import gymnasium as gym
+import numpy as np
+from lerobot.envs.configs import EnvConfig
 
-from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
-from lerobot_pocketdp3.envs.adroit_tasks import (  # noqa: E402
+from lerobot_pocketdp3.envs.adroit_tasks import (
     DEFAULT_SUCCESS_RULE,
     SUCCESS_RULES,
     AdroitTask,
     get_success_rule,
     get_task,
 )
-from lerobot_pocketdp3.envs.base import (  # noqa: E402
+from lerobot_pocketdp3.envs.base import (
     GYM_NAMESPACE,
+    MujocoCamera,
+    MujocoSimulation,
     PointCloudEnvConfig,
     PointCloudEnvFactory,
     PointCloudSimEnv,
-    register_gym_env,
-)
-from lerobot_pocketdp3.envs.metaworld import (  # noqa: E402
-    _FAST_RENDER_OFF_FLAGS,
     RenderingUnavailableError,
-    _rendering_error,
+    import_mujoco,
+    register_gym_env,
+    require_modules,
 )
-from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, simulator_seed  # noqa: E402
-from lerobot_pocketdp3.pointcloud import (  # noqa: E402
-    DEFAULT_MIN_POINTS,
-    CameraIntrinsics,
-    CameraPose,
-    camera_rays,
-    crop_to_box,
-    depth_to_world_points,
-    sample_fixed_size,
-)
+from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream
 
 __all__ = [
     "ADROIT_EXTRA_HINT",
     "CONTROL_FPS",
     "GYM_ID",
     "STATE_DIM",
+    "STATE_NAMES",
     "AdroitPointCloudEnv",
     "AdroitPointCloudEnvConfig",
     "AdroitPointCloudEnvFactory",
@@ -87,6 +76,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 STATE_DIM = 24
+STATE_NAMES = tuple(f"hand_joint_{i}" for i in range(STATE_DIM))
 CONTROL_FPS = 50
 """Env steps per second: 2 (action repeat) x 5 MuJoCo steps of 2 ms = 20 ms per env step."""
 ADROIT_EXTRA_HINT = "install the adroit extra: pip install 'lerobot_policy_pocketdp3[adroit]' (gymnasium-robotics)"
@@ -94,12 +84,7 @@ ADROIT_EXTRA_HINT = "install the adroit extra: pip install 'lerobot_policy_pocke
 
 def require_gymnasium_robotics() -> None:
     """Raise :class:`ImportError` naming the extra to install when gymnasium-robotics is missing (cheap check)."""
-    import importlib.util
-
-    if importlib.util.find_spec("gymnasium_robotics") is None:
-        raise ImportError(
-            f"the adroit_pointcloud env needs gymnasium-robotics, which is not installed; {ADROIT_EXTRA_HINT}"
-        )
+    require_modules("adroit_pointcloud", ("gymnasium_robotics",), ADROIT_EXTRA_HINT)
 
 
 def goal_measures(task: str, env: Any) -> dict[str, float]:
@@ -120,14 +105,11 @@ def goal_measures(task: str, env: Any) -> dict[str, float]:
     return {"pen_distance": float(distance), "orientation": float(np.dot(pen_axis, target_axis))}
 
 
-class _AdroitSimulation:
-    """The gymnasium-robotics env, the render-only model with the task's camera, and the point-cloud stages."""
+class _AdroitSimulation(MujocoSimulation):
+    """The gymnasium-robotics env and the render-only model with the task's camera."""
 
     def __init__(self, row: AdroitTask, n_points: int, image_size: int, fast_render: bool) -> None:
-        try:
-            import mujoco
-        except Exception as err:  # an EGL/OSMesa problem surfaces at import time
-            raise _rendering_error(err) from err
+        mujoco = import_mujoco()
         try:
             import gymnasium_robotics
         except ImportError as err:
@@ -138,7 +120,6 @@ class _AdroitSimulation:
         self._mujoco = mujoco
         self.row = row
         self.n_points = n_points
-        self.fast_render = fast_render
         gym.register_envs(gymnasium_robotics)
         # The bare env: our step limit and seeding are the only ones.
         self.env = gym.make(row.gym_id, disable_env_checker=True).unwrapped
@@ -160,26 +141,34 @@ class _AdroitSimulation:
         for attr in ("nbody", "ngeom", "nsite", "nq", "nmocap"):
             if getattr(self.render_model, attr) != getattr(model, attr):
                 raise RuntimeError(f"task {row.name}: the render model differs from the simulator's in {attr}")
-        self.render_data = mujoco.MjData(self.render_model)
-        if fast_render:
-            self.render_model.vis.quality.offsamples = 0  # no multisampling (costly on a software renderer)
-        self.cam_id = mujoco.mj_name2id(self.render_model, mujoco.mjtObj.mjOBJ_CAMERA, cam.name)
-        fovy = float(self.render_model.cam_fovy[self.cam_id])
-        self.intrinsics = CameraIntrinsics.from_fovy(fovy, width=image_size, height=image_size)
-        self.rays = camera_rays(self.intrinsics)
-        try:
-            self.renderer = mujoco.Renderer(self.render_model, height=image_size, width=image_size)
-        except Exception as err:
-            raise _rendering_error(err) from err
+        self._render_data = mujoco.MjData(self.render_model)
+        self.camera = MujocoCamera(
+            mujoco,
+            self.render_model,
+            mujoco.mj_name2id(self.render_model, mujoco.mjtObj.mjOBJ_CAMERA, cam.name),
+            image_size=image_size,
+            box=row.box,
+            n_points=n_points,
+            fast_render=fast_render,
+            label=f"Adroit task {row.name}, camera {cam.name}",
+        )
         start, stop = row.qpos_slice
         self.state_index = np.arange(model.nq)[start:stop]
         if len(self.state_index) != STATE_DIM:
             raise RuntimeError(f"task {row.name}: qpos[{start}:{stop}] has {len(self.state_index)} values, not 24")
 
-    def _sync(self) -> None:
+    @property
+    def render_data(self) -> Any:
+        return self._render_data
+
+    @property
+    def cam_id(self) -> int:
+        return self.camera.cam_id
+
+    def _before_render(self) -> None:
         """Copy the simulator's pose and per-episode placements into the render model; forward kinematics."""
         m, d = self.env.model, self.env.data
-        rm, rd = self.render_model, self.render_data
+        rm, rd = self.render_model, self._render_data
         for name in ("body_pos", "body_quat", "geom_pos", "geom_quat", "site_pos", "site_quat"):
             getattr(rm, name)[:] = getattr(m, name)
         rd.qpos[:] = d.qpos
@@ -188,45 +177,12 @@ class _AdroitSimulation:
         self._mujoco.mj_kinematics(rm, rd)
         self._mujoco.mj_camlight(rm, rd)
 
-    def render(self, rgb: bool, depth: bool = True) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """RGB (H, W, 3) uint8 and metric depth (H, W) float32 of the current state, as asked."""
-        self._sync()
-        r = self.renderer
-        r.update_scene(self.render_data, camera=self.cam_id)
-        if self.fast_render:
-            for flag in _FAST_RENDER_OFF_FLAGS:
-                r.scene.flags[getattr(self._mujoco.mjtRndFlag, flag)] = False
-        image = r.render().copy() if rgb else None
-        depth_image = None
-        if depth:
-            r.enable_depth_rendering()
-            try:
-                depth_image = r.render().copy()
-            finally:
-                r.disable_depth_rendering()
-        return image, depth_image
-
-    def pointcloud(self, depth: np.ndarray) -> np.ndarray:
-        """(H, W) depth -> (n_points, 3) float32."""
-        rd = self.render_data
-        pose = CameraPose.from_arrays(rd.cam_xpos[self.cam_id], rd.cam_xmat[self.cam_id])
-        points = depth_to_world_points(depth, self.intrinsics, pose, self.rays)
-        cropped = crop_to_box(points, self.row.box)
-        try:
-            return sample_fixed_size(cropped, self.n_points, min_points=DEFAULT_MIN_POINTS, box=self.row.box)
-        except ValueError as err:
-            raise ValueError(f"Adroit task {self.row.name}, camera {self.row.camera.name}: {err}") from err
-
     def agent_pos(self) -> np.ndarray:
         return self.env.data.qpos[self.state_index].astype(np.float32)
 
     def goal_measures(self) -> dict[str, float]:
         """:func:`goal_measures` of the simulator's current state."""
         return goal_measures(self.row.name, self.env)
-
-    def close(self) -> None:
-        self.renderer.close()
-        self.env.close()
 
 
 class AdroitPointCloudEnv(PointCloudSimEnv):
@@ -264,36 +220,20 @@ class AdroitPointCloudEnv(PointCloudSimEnv):
             fast_render=fast_render,
             render_mode=render_mode,
             scene_stream=scene_stream,
-            state_dim=STATE_DIM,
-            action_dim=self.row.action_dim,
+            state_names=STATE_NAMES,
+            action_names=[f"a{i}" for i in range(self.row.action_dim)],
             scene_round=scene_round,
         )
 
     def _make_sim(self) -> _AdroitSimulation:
         return _AdroitSimulation(self.row, self.n_points, self.image_size, self.fast_render)
 
-    def _observe(self) -> dict[str, np.ndarray]:
-        sim = self._ensure_sim()
-        rgb, depth = sim.render(rgb=self.use_pixels)
-        obs = {"pointcloud": sim.pointcloud(depth), "agent_pos": sim.agent_pos()}
-        if rgb is not None:
-            obs["pixels"] = rgb
-        self._last_rgb = rgb
-        return obs
+    def _reset_sim(self, sim: _AdroitSimulation, sim_seed: int) -> np.ndarray:
+        raw_obs, _ = sim.env.reset(seed=sim_seed)
+        return raw_obs
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        super().reset(seed=seed)
-        sim = self._ensure_sim()
-        # The stream keeps demonstration and evaluation scenes apart.
-        sim_seed = simulator_seed(seed, self.scene_stream, self.np_random, self.scene_round)
-        self._raw_obs, _ = sim.env.reset(seed=sim_seed)
-        self._steps = 0
-        self._success_steps = 0
+    def _reset_episode(self) -> None:
         self._recent_goals: list[bool] = []
-        self._needs_reset = False
-        return self._observe(), {"is_success": False, "success_steps": 0}
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         act = self._checked_action(action)
@@ -328,30 +268,6 @@ class AdroitPointCloudEnv(PointCloudSimEnv):
 
         return load_dapg_expert(ADROIT_EXPERT_DIR / self.row.expert_file)
 
-    def dataset_features(self, include_image: bool = True) -> dict[str, dict]:
-        """The LeRobotDataset feature spec of this env's demonstrations."""
-        features = {
-            OBS_POINTCLOUD: {"dtype": "float32", "shape": (self.n_points, 3), "names": ["points", "xyz"]},
-            OBS_STATE: {
-                "dtype": "float32",
-                "shape": (STATE_DIM,),
-                "names": [f"hand_joint_{i}" for i in range(STATE_DIM)],
-            },
-            OBS_IMAGE: {
-                "dtype": "image",
-                "shape": (self.image_size, self.image_size, 3),
-                "names": ["height", "width", "channels"],
-            },
-            ACTION: {
-                "dtype": "float32",
-                "shape": (self.action_dim,),
-                "names": [f"a{i}" for i in range(self.action_dim)],
-            },
-        }
-        if not include_image:
-            del features[OBS_IMAGE]
-        return features
-
 
 class AdroitPointCloudEnvFactory(PointCloudEnvFactory):
     """Picklable factory of one :class:`AdroitPointCloudEnv` (see :class:`.base.PointCloudEnvFactory`)."""
@@ -384,79 +300,39 @@ class AdroitPointCloudEnvConfig(PointCloudEnvConfig):
     factory: ClassVar[type[PointCloudEnvFactory]] = AdroitPointCloudEnvFactory
     control_mode: ClassVar[str] = "position"  # joint position targets
     robot_type: ClassVar[str] = "adroit_hand"
+    state_dim: ClassVar[int] = STATE_DIM
+    suite_name: ClassVar[str] = "Adroit"
 
     task: str = "door"
     fps: int = CONTROL_FPS
     episode_length: int = 0
-    n_points: int = 512
-    image_size: int = 128
-    use_pixels: bool = False
-    fast_render: bool = True
     success_rule: str = DEFAULT_SUCCESS_RULE
-    features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {
-            ACTION: ACTION,
-            "pointcloud": OBS_POINTCLOUD,
-            "agent_pos": OBS_STATE,
-            "pixels": OBS_IMAGE,
-        }
-    )
 
     def __post_init__(self) -> None:
-        rows = [get_task(name) for name in self.tasks]
-        self.task = ",".join(row.name for row in rows)  # the table's names ("door"), LeRobot's task groups
-        require_gymnasium_robotics()
-        action_dims = {row.action_dim for row in rows}
+        if self.episode_length < 0:
+            raise ValueError(f"env.episode_length must be >= 0 (0: the task's own), got {self.episode_length}")
+        if self.success_rule not in SUCCESS_RULES:
+            raise ValueError(f"env.success_rule must be one of {tuple(SUCCESS_RULES)}, got {self.success_rule!r}")
+        super().__post_init__()
+
+    def canonical_task(self, name: str) -> str:
+        return get_task(name).name
+
+    def action_dim(self) -> int:
+        action_dims = {get_task(name).action_dim for name in self.tasks}
         if len(action_dims) != 1:
             raise ValueError(
                 f"env.task={self.task!r} mixes action sizes {sorted(action_dims)}; "
                 "one lerobot run evaluates tasks of one action size (run one task at a time)"
             )
-        if self.episode_length < 0:
-            raise ValueError(f"env.episode_length must be >= 0 (0: the task's own), got {self.episode_length}")
-        if self.success_rule not in SUCCESS_RULES:
-            raise ValueError(f"env.success_rule must be one of {tuple(SUCCESS_RULES)}, got {self.success_rule!r}")
-        for name in ("n_points", "image_size"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"env.{name} must be positive, got {getattr(self, name)}")
-        self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(action_dims.pop(),))
-        # FeatureType has no point-cloud member; LeRobot's dataset code also types it STATE.
-        self.features["pointcloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 3))
-        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))
-        if self.use_pixels:
-            self.features["pixels"] = PolicyFeature(
-                type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
-            )
-        else:
-            self.features.pop("pixels", None)
-
-    @property
-    def tasks(self) -> list[str]:
-        names = [t.strip() for t in (self.task or "").split(",") if t.strip()]
-        if not names:
-            raise ValueError(f"env.task must name at least one Adroit task (door, hammer, pen), got {self.task!r}")
-        return [get_task(name).name for name in names]
+        return action_dims.pop()
 
     @property
     def gym_kwargs(self) -> dict[str, Any]:
-        return {
-            "n_points": self.n_points,
-            "image_size": self.image_size,
-            "episode_length": self.episode_length or None,
-            "use_pixels": self.use_pixels,
-            "fast_render": self.fast_render,
-            "success_rule": self.success_rule,
-        }
+        return {**super().gym_kwargs, "episode_length": self.episode_length or None, "success_rule": self.success_rule}
 
     def require_simulator(self) -> None:
         require_gymnasium_robotics()
 
     def task_description(self, task: str) -> str:
         return f"adroit-{task}"
-
-    def get_env_processors(self):
-        """Identity: the observations already have the shapes and dtypes the policy expects."""
-        from lerobot.processor import PolicyProcessorPipeline
-
-        return PolicyProcessorPipeline(steps=[]), PolicyProcessorPipeline(steps=[])

@@ -1,43 +1,233 @@
-"""What the point-cloud envs of every suite share: argument checks, spaces, the lazy simulator, pickling, rendering,
-and how LeRobot builds them.
+"""What the point-cloud envs of every suite share: the simulator's MuJoCo camera (rendering, its errors, depth ->
+points), argument checks, spaces, scene streams, the lazy simulator, pickling, dataset features, and how LeRobot
+builds them.
 
-Each suite's env (:mod:`.metaworld`, :mod:`.adroit`) subclasses :class:`PointCloudSimEnv` and adds its simulator
-(``_make_sim``), its ``reset`` and its ``step``. A simulator object offers ``render(rgb, depth) -> (rgb, depth)``
-and ``close()``; it is built on the first reset, so an env can be pickled into a vector env's worker process
-before any simulator exists, and is rebuilt there.
+A suite (:mod:`.metaworld`, :mod:`.adroit`) supplies only what is its own: its task table lookups, its simulator
+(a :class:`MujocoSimulation` with a :class:`MujocoCamera`), its expert and its success test. Its env subclasses
+:class:`PointCloudSimEnv` and adds ``_make_sim``, ``_reset_sim`` (the simulator's reset from the scene stream's
+seed) and ``step``. The simulator is built on the first reset, so an env can be pickled into a vector env's worker
+process before any simulator exists, and is rebuilt there.
 
 Each suite's ``EnvConfig`` subclasses :class:`PointCloudEnvConfig`, which builds the envs the way the installed
 LeRobot asks (:mod:`lerobot_pocketdp3.compat`): through ``sim_settings()`` (LeRobot 0.7: a Gymnasium env id that
 importing this package registers, built by LeRobot's own vector env) or ``create_envs()`` (LeRobot 0.6: gymnasium
 vector envs of :class:`PointCloudEnvFactory`, one per task).
+
+Headless machines render through EGL: set ``MUJOCO_GL=egl`` before the process starts (the Makefile and the tests
+do; Mesa's llvmpipe on a machine without a GPU). Where no GL backend works, the first ``reset()`` raises
+:class:`RenderingUnavailableError` saying what to set.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import logging
-from dataclasses import dataclass
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
 from lerobot_pocketdp3 import compat
-from lerobot_pocketdp3.envs.scenes import SceneStream, next_evaluation_round, scene_seed
+from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
+from lerobot_pocketdp3.depth import DepthToPointCloud, PointCloudSettings
+from lerobot_pocketdp3.envs.scenes import SceneStream, next_evaluation_round, scene_seed, simulator_seed
 from lerobot_pocketdp3.envs.vector import make_vector_envs
+from lerobot_pocketdp3.pointcloud import CameraIntrinsics, CameraPose, CropBox
+
+__all__ = [
+    "GYM_NAMESPACE",
+    "MujocoCamera",
+    "MujocoSimulation",
+    "PointCloudEnvConfig",
+    "PointCloudEnvFactory",
+    "PointCloudSimEnv",
+    "RenderingUnavailableError",
+    "import_mujoco",
+    "register_gym_env",
+    "rendering_error",
+    "require_modules",
+]
 
 logger = logging.getLogger(__name__)
 
 GYM_NAMESPACE = "lerobot_pocketdp3"
 """The namespace of the Gymnasium ids this package registers: LeRobot imports a module of that name to find them."""
 
+_FAST_RENDER_OFF_FLAGS = ("mjRND_SHADOW", "mjRND_REFLECTION")
+
+
+class RenderingUnavailableError(RuntimeError):
+    """MuJoCo cannot render offscreen on this machine."""
+
+
+def rendering_error(err: BaseException) -> RenderingUnavailableError:
+    """The one error of a MuJoCo that cannot render: what failed, the ``MUJOCO_GL`` in effect, and what to set."""
+    gl = os.environ.get("MUJOCO_GL")
+    setting = f"MUJOCO_GL={gl!r}" if gl else "MUJOCO_GL unset (MuJoCo then uses GLFW, which needs a display)"
+    return RenderingUnavailableError(
+        f"MuJoCo cannot render offscreen with {setting} ({type(err).__name__}: {err}). "
+        "Headless machines need EGL: set MUJOCO_GL=egl before the process starts and install Mesa's EGL driver "
+        "(Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri), or use MUJOCO_GL=glfw on a machine with a display."
+    )
+
+
+def require_modules(env_name: str, modules: Sequence[str], hint: str) -> None:
+    """Raise ImportError naming ``hint`` (the extra to install) when one of ``modules`` is missing (cheap check:
+    nothing is imported). The plugin itself needs no simulator (a real robot has none); only the envs do."""
+    for module in modules:
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except (ImportError, ValueError):  # a module set to None in sys.modules, or a broken install
+            found = False
+        if not found:
+            raise ImportError(f"the {env_name} env needs {module!r}, which is not installed: {hint}")
+
+
+def import_mujoco() -> Any:
+    """``mujoco``, imported; a GL problem at import time (EGL/OSMesa) is a :class:`RenderingUnavailableError`."""
+    try:
+        import mujoco
+    except ImportError:
+        raise
+    except Exception as err:
+        raise rendering_error(err) from err
+    return mujoco
+
+
+class MujocoCamera:
+    """One camera of a MuJoCo model: its renderer (RGB and metric depth of ``image_size`` x ``image_size``), its
+    intrinsics and the depth -> points converter of its crop box (:class:`lerobot_pocketdp3.depth.DepthToPointCloud`,
+    the camera's pose read from the data every frame).
+
+    Args:
+        mujoco: the imported ``mujoco`` module.
+        model: the model to render (the camera is ``cam_id`` of it).
+        cam_id: the camera's index.
+        image_size: image side in pixels.
+        box: the task's crop box (world frame).
+        n_points: points per cloud.
+        fast_render: no multisampling, shadows or reflections (depth is unchanged).
+        label: how errors name the task and camera.
+    """
+
+    def __init__(
+        self,
+        mujoco: Any,
+        model: Any,
+        cam_id: int,
+        *,
+        image_size: int,
+        box: CropBox,
+        n_points: int,
+        fast_render: bool,
+        label: str,
+    ) -> None:
+        self._mujoco = mujoco
+        self.cam_id = cam_id
+        self.fast_render = fast_render
+        self.label = label
+        if fast_render:
+            model.vis.quality.offsamples = 0  # no multisampling (costly on a software renderer)
+        self.fovy = float(model.cam_fovy[cam_id])
+        self.intrinsics = CameraIntrinsics.from_fovy(self.fovy, width=image_size, height=image_size)
+        self.points = DepthToPointCloud(
+            PointCloudSettings(box=box, intrinsics=self.intrinsics, n_points=n_points), name=label
+        )
+        self.renderer = self.make_renderer(model, image_size, image_size)
+
+    @staticmethod
+    def make_renderer(model: Any, height: int, width: int) -> Any:
+        """A ``mujoco.Renderer``; a machine that cannot render gets :class:`RenderingUnavailableError`."""
+        import mujoco
+
+        try:
+            return mujoco.Renderer(model, height=height, width=width)
+        except Exception as err:
+            raise rendering_error(err) from err
+
+    def pose(self, data: Any) -> CameraPose:
+        """The camera's world pose in ``data`` (after kinematics)."""
+        return CameraPose.from_arrays(data.cam_xpos[self.cam_id], data.cam_xmat[self.cam_id])
+
+    def render(self, data: Any, rgb: bool, depth: bool = True) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """RGB (H, W, 3) uint8 and metric depth (H, W) float32 of ``data``, as asked (new arrays)."""
+        r = self.renderer
+        r.update_scene(data, camera=self.cam_id)
+        if self.fast_render:
+            for flag in _FAST_RENDER_OFF_FLAGS:
+                r.scene.flags[getattr(self._mujoco.mjtRndFlag, flag)] = False
+        image = r.render() if rgb else None  # render() returns a new array each call
+        depth_image = None
+        if depth:
+            r.enable_depth_rendering()
+            try:
+                depth_image = r.render()
+            finally:
+                r.disable_depth_rendering()
+        return image, depth_image
+
+    def pointcloud(self, depth: np.ndarray, data: Any) -> np.ndarray:
+        """(H, W) metric depth rendered from ``data`` -> (n_points, 3) float32 world points."""
+        try:
+            return self.points.from_metres(depth, self.pose(data))
+        except ValueError as err:
+            raise ValueError(f"{self.label}: {err}") from err
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+class MujocoSimulation:
+    """A suite's simulator: its env, the :class:`MujocoCamera` ``camera`` it renders, and ``render_data`` (the
+    MuJoCo data the camera sees; ``_before_render`` brings it up to date)."""
+
+    camera: MujocoCamera
+
+    @property
+    def render_data(self) -> Any:
+        return self.env.data
+
+    def _before_render(self) -> None:
+        """Brings ``render_data`` up to date with the simulator (nothing when the camera renders the simulator)."""
+
+    def render(self, rgb: bool, depth: bool = True) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """RGB (H, W, 3) uint8 and metric depth (H, W) float32 of the current state, as asked."""
+        self._before_render()
+        return self.camera.render(self.render_data, rgb, depth)
+
+    def camera_pose(self) -> CameraPose:
+        return self.camera.pose(self.render_data)
+
+    def pointcloud(self, depth: np.ndarray) -> np.ndarray:
+        """(H, W) depth of the last :meth:`render` -> (n_points, 3) float32."""
+        return self.camera.pointcloud(depth, self.render_data)
+
+    def agent_pos(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self.camera.close()
+        self.env.close()
+
 
 class PointCloudSimEnv(gym.Env):
     """Base of the suites' envs: observation ``pointcloud`` (N, 3) float32 and ``agent_pos`` (S,) float32, optional
-    ``pixels`` (H, W, 3) uint8, actions in [-1, 1]^A."""
+    ``pixels`` (H, W, 3) uint8, actions in [-1, 1]^A.
+
+    Every reset, seeded or not, draws the simulator's seed from the env's scene stream and round
+    (:func:`lerobot_pocketdp3.envs.scenes.simulator_seed`). A suite sets ``state_names`` and ``action_names``
+    (its dataset features) and ``demo_kwargs`` (the arguments of a demonstration env besides the demo stream).
+    """
 
     metadata = {"render_modes": ["rgb_array"]}
+    demo_kwargs: ClassVar[dict[str, Any]] = {}
 
     def _setup(
         self,
@@ -49,8 +239,8 @@ class PointCloudSimEnv(gym.Env):
         fast_render: bool,
         render_mode: str | None,
         scene_stream: SceneStream,
-        state_dim: int,
-        action_dim: int,
+        state_names: Sequence[str],
+        action_names: Sequence[str],
         scene_round: int = 0,
     ) -> None:
         """Checks the common arguments and sets the attributes, spaces and episode state every suite's env has."""
@@ -71,15 +261,17 @@ class PointCloudSimEnv(gym.Env):
         self.render_mode = render_mode
         self.scene_stream = scene_stream
         self.scene_round = int(scene_round)
-        self.action_dim = action_dim
+        self.state_names = tuple(state_names)
+        self.action_names = tuple(action_names)
+        self.action_dim = len(self.action_names)
         obs = {
             "pointcloud": spaces.Box(-np.inf, np.inf, shape=(n_points, 3), dtype=np.float32),
-            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(state_dim,), dtype=np.float32),
+            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(len(self.state_names),), dtype=np.float32),
         }
         if use_pixels:
             obs["pixels"] = spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
         self.observation_space = spaces.Dict(obs)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(action_dim,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.action_dim,), dtype=np.float32)
         self._sim: Any = None
         self._raw_obs: np.ndarray | None = None
         self._last_rgb: np.ndarray | None = None
@@ -87,9 +279,34 @@ class PointCloudSimEnv(gym.Env):
         self._success_steps = 0
         self._needs_reset = True
 
-    def _make_sim(self) -> Any:
+    @classmethod
+    def for_demonstrations(
+        cls, task: str, *, n_points: int, image_size: int, episode_length: int, use_pixels: bool
+    ) -> PointCloudSimEnv:
+        """The env of a demonstration collection: the demo scene stream, whole episodes."""
+        from lerobot_pocketdp3.envs.scenes import DEMO_STREAM
+
+        return cls(
+            task,
+            n_points=n_points,
+            image_size=image_size,
+            episode_length=episode_length,
+            use_pixels=use_pixels,
+            scene_stream=DEMO_STREAM,
+            **cls.demo_kwargs,
+        )
+
+    # -- what a suite supplies -----------------------------------------------------------------------
+    def _make_sim(self) -> MujocoSimulation:
         """The suite's simulator (built on first use, in the process that steps the env)."""
         raise NotImplementedError
+
+    def _reset_sim(self, sim: Any, sim_seed: int) -> np.ndarray:
+        """Resets the simulator to the scene of ``sim_seed``; returns its own observation vector (the expert's)."""
+        raise NotImplementedError
+
+    def _reset_episode(self) -> None:
+        """Per-episode state of the suite, cleared at every reset."""
 
     # -- pickling: the simulator is rebuilt lazily in the new process ------------------------------
     def __getstate__(self) -> dict[str, Any]:
@@ -101,6 +318,29 @@ class PointCloudSimEnv(gym.Env):
         if self._sim is None:
             self._sim = self._make_sim()
         return self._sim
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """A new episode; ``seed`` picks the scene within the env's scene stream and round, and an unseeded reset
+        draws its scene number from the env's generator (never the simulator's own next draw)."""
+        super().reset(seed=seed)
+        sim = self._ensure_sim()
+        self._raw_obs = self._reset_sim(sim, simulator_seed(seed, self.scene_stream, self.np_random, self.scene_round))
+        self._steps = 0
+        self._success_steps = 0
+        self._needs_reset = False
+        self._reset_episode()
+        return self._observe(), {"is_success": False, "success_steps": 0}
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        sim = self._ensure_sim()
+        rgb, depth = sim.render(rgb=self.use_pixels)
+        obs = {"pointcloud": sim.pointcloud(depth), "agent_pos": sim.agent_pos()}
+        if rgb is not None:
+            obs["pixels"] = rgb
+        self._last_rgb = rgb
+        return obs
 
     def _checked_action(self, action: np.ndarray, hint: str = "") -> np.ndarray:
         """(A,) float64 in [-1, 1]: refuses stepping before reset, a wrong shape and NaN/inf, each in one line."""
@@ -128,6 +368,23 @@ class PointCloudSimEnv(gym.Env):
         if self._raw_obs is None:
             raise RuntimeError(f"{self.task_description}: call reset() first")
         return self._raw_obs
+
+    def dataset_features(self, include_image: bool = True) -> dict[str, dict]:
+        """The LeRobotDataset feature spec of this env's demonstrations (the observation's keys as LeRobot names
+        them: point cloud, state, RGB image unless ``include_image`` is off, action)."""
+        features = {
+            OBS_POINTCLOUD: {"dtype": "float32", "shape": (self.n_points, 3), "names": ["points", "xyz"]},
+            OBS_STATE: {"dtype": "float32", "shape": (len(self.state_names),), "names": list(self.state_names)},
+            OBS_IMAGE: {
+                "dtype": "image",
+                "shape": (self.image_size, self.image_size, 3),
+                "names": ["height", "width", "channels"],
+            },
+            ACTION: {"dtype": "float32", "shape": (self.action_dim,), "names": list(self.action_names)},
+        }
+        if not include_image:
+            del features[OBS_IMAGE]
+        return features
 
     def close(self) -> None:
         if self._sim is not None:
@@ -158,24 +415,81 @@ class PointCloudEnvFactory:
         return compat.freeze_after_episode_end(env) if self.freeze_after_episode_end else env
 
 
+def _default_features_map() -> dict[str, str]:
+    return {ACTION: ACTION, "pointcloud": OBS_POINTCLOUD, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
+
+
 @compat.env_creation
 @dataclass
 class PointCloudEnvConfig(EnvConfig):
-    """The ``EnvConfig`` body the suites share; a suite sets the class attributes and ``tasks``, ``gym_kwargs``.
+    """The ``EnvConfig`` body the suites share; a suite sets the class attributes, the defaults of the fields and
+    :meth:`canonical_task` / :meth:`action_dim`.
 
     ``make_env`` builds one vector env of ``n_envs`` copies per task: from :meth:`sim_settings` on LeRobot 0.7
-    (one task per config there), from :meth:`vector_envs` on LeRobot 0.6.
+    (one task per config there), from :meth:`vector_envs` on LeRobot 0.6. The features are the env's observation
+    (``pointcloud``, ``agent_pos``, ``pixels`` with ``use_pixels``) and the action.
     """
 
     env_id: ClassVar[str]  # the registered Gymnasium id
     factory: ClassVar[type[PointCloudEnvFactory]]
     control_mode: ClassVar[str]  # what an action commands, in LeRobot 0.7's terms: "delta" or "position"
     robot_type: ClassVar[str]
+    state_dim: ClassVar[int]
+    suite_name: ClassVar[str]  # how errors name the suite's tasks
+
+    episode_length: int = 0
+    n_points: int = 512
+    image_size: int = 128
+    use_pixels: bool = False
+    fast_render: bool = True
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=_default_features_map)
+
+    def __post_init__(self) -> None:
+        # Validates the names (one clear error with close matches) and spells them as the task table does, so that
+        # LeRobot's task groups (`make_env` splits `task`) are the env's own names.
+        self.task = ",".join(self.tasks)
+        self.require_simulator()
+        for name in ("n_points", "image_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"env.{name} must be positive, got {getattr(self, name)}")
+        self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim(),))
+        # FeatureType has no point-cloud member; LeRobot's dataset code also types it STATE.
+        self.features["pointcloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 3))
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(self.state_dim,))
+        if self.use_pixels:
+            self.features["pixels"] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
+            )
+        else:
+            self.features.pop("pixels", None)
+
+    def canonical_task(self, name: str) -> str:
+        """The task table's name of ``name`` (ValueError with close matches when unknown)."""
+        raise NotImplementedError
+
+    def action_dim(self) -> int:
+        """The action size of the config's tasks."""
+        raise NotImplementedError
 
     @property
     def tasks(self) -> list[str]:
         """The canonical names of the tasks in ``task`` (one, or a comma-separated list)."""
-        raise NotImplementedError
+        names = [t.strip() for t in (self.task or "").split(",") if t.strip()]
+        if not names:
+            raise ValueError(f"env.task must name at least one {self.suite_name} task, got {self.task!r}")
+        return [self.canonical_task(name) for name in names]
+
+    @property
+    def gym_kwargs(self) -> dict[str, Any]:
+        """The env's arguments (a suite adds its own)."""
+        return {
+            "n_points": self.n_points,
+            "image_size": self.image_size,
+            "episode_length": self.episode_length,
+            "use_pixels": self.use_pixels,
+            "fast_render": self.fast_render,
+        }
 
     def require_simulator(self) -> None:
         """Raises ImportError naming the extra to install when the suite's simulator is missing (cheap check)."""
@@ -183,6 +497,12 @@ class PointCloudEnvConfig(EnvConfig):
     def task_description(self, task: str) -> str:
         """The task's description, as the env reports it."""
         return task
+
+    def get_env_processors(self):
+        """Identity: the observations already have the shapes and dtypes the policy expects."""
+        from lerobot.processor import PolicyProcessorPipeline
+
+        return PolicyProcessorPipeline(steps=[]), PolicyProcessorPipeline(steps=[])
 
     @property
     def package_name(self) -> str:

@@ -29,42 +29,40 @@ lerobot-eval (the plugin package imports :mod:`lerobot_pocketdp3.envs`, which re
 from __future__ import annotations
 
 import logging
-import os
-from dataclasses import dataclass, field  # noqa: E402
-from typing import Any, ClassVar  # noqa: E402
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
-import numpy as np  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature  # noqa: E402
-from lerobot.envs.configs import EnvConfig  # noqa: E402
-from lerobot.processor import ObservationProcessorStep  # noqa: E402
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE  # noqa: E402
+import numpy as np
+from gymnasium import spaces
+from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.processor import ObservationProcessorStep
 
-from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD  # noqa: E402
-from lerobot_pocketdp3.envs.base import (  # noqa: E402
+from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
+from lerobot_pocketdp3.envs.base import (
     GYM_NAMESPACE,
+    MujocoCamera,
+    MujocoSimulation,
     PointCloudEnvConfig,
     PointCloudEnvFactory,
     PointCloudSimEnv,
+    RenderingUnavailableError,
+    import_mujoco,
     register_gym_env,
+    require_modules,
 )
-from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task  # noqa: E402
-from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream, simulator_seed  # noqa: E402
-from lerobot_pocketdp3.pointcloud import (  # noqa: E402
-    DEFAULT_MIN_POINTS,
-    CameraIntrinsics,
-    CameraPose,
-    _world_points_in_box,
-    camera_rays,
-    sample_fixed_size,
-)
+from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task
+from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream
+from lerobot_pocketdp3.pointcloud import CameraIntrinsics
 
 __all__ = [
     "ACTION_DIM",
+    "ACTION_NAMES",
     "CONTROL_FPS",
     "GYM_ID",
     "OBS_POINTCLOUD",
     "STATE_DIM",
+    "STATE_NAMES",
     "STATE_SITES",
     "MetaWorldPointCloudEnv",
     "MetaWorldPointCloudEnvConfig",
@@ -75,53 +73,28 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-ACTION_DIM = 4
 STATE_SITES = ("endEffector", "rightEndEffector", "leftEndEffector")
-STATE_DIM = 3 * len(STATE_SITES)
+STATE_NAMES = tuple(f"{site}.{axis}" for site in STATE_SITES for axis in "xyz")
+STATE_DIM = len(STATE_NAMES)
+ACTION_NAMES = ("dx", "dy", "dz", "gripper")
+ACTION_DIM = len(ACTION_NAMES)
 CONTROL_FPS = 80
 """MetaWorld's control rate: 5 MuJoCo steps of 2.5 ms per env step."""
-
-_FAST_RENDER_OFF_FLAGS = ("mjRND_SHADOW", "mjRND_REFLECTION")
-
-
-class RenderingUnavailableError(RuntimeError):
-    """MuJoCo cannot render offscreen on this machine."""
-
 
 SIM_EXTRA_HINT = "pip install 'lerobot_policy_pocketdp3[metaworld]'"
 
 
 def require_metaworld() -> None:
-    """Raise ImportError naming the extra to install when MetaWorld or MuJoCo is missing.
-
-    The plugin itself needs neither (a real robot has no simulator); only the MetaWorld env does.
-    """
-    import importlib.util
-
-    for module in ("mujoco", "metaworld"):
-        try:
-            found = importlib.util.find_spec(module) is not None
-        except (ImportError, ValueError):  # a module set to None in sys.modules, or a broken install
-            found = False
-        if not found:
-            raise ImportError(
-                f"the MetaWorld env needs {module!r}, which is not installed: {SIM_EXTRA_HINT} "
-                "(MetaWorld 3.0.0 with mujoco 3.3.0; the policy and the real-robot path work without it)"
-            )
-
-
-def _rendering_error(err: BaseException) -> RenderingUnavailableError:
-    gl = os.environ.get("MUJOCO_GL")
-    setting = f"MUJOCO_GL={gl!r}" if gl else "MUJOCO_GL unset (MuJoCo then uses GLFW, which needs a display)"
-    return RenderingUnavailableError(
-        f"MuJoCo cannot render offscreen with {setting} ({type(err).__name__}: {err}). "
-        "Headless machines need EGL: set MUJOCO_GL=egl before the process starts and install Mesa's EGL driver "
-        "(Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri), or use MUJOCO_GL=glfw on a machine with a display."
+    """Raise ImportError naming the extra to install when MetaWorld or MuJoCo is missing (cheap check)."""
+    require_modules(
+        "MetaWorld",
+        ("mujoco", "metaworld"),
+        f"{SIM_EXTRA_HINT} (MetaWorld 3.0.0 with mujoco 3.3.0; the policy and the real-robot path work without it)",
     )
 
 
-class _Simulation:
-    """The MetaWorld env, its renderer and the point-cloud stages; built once per env, lazily."""
+class _Simulation(MujocoSimulation):
+    """The MetaWorld env, its task camera (and a second renderer at a depth camera's resolution); built lazily."""
 
     def __init__(
         self,
@@ -133,12 +106,7 @@ class _Simulation:
         depth_size: tuple[int, int] | None = None,
     ) -> None:
         require_metaworld()
-        try:
-            import mujoco
-        except ImportError:
-            raise
-        except Exception as err:  # an EGL/OSMesa problem surfaces at import time
-            raise _rendering_error(err) from err
+        mujoco = import_mujoco()
         import metaworld.policies
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
@@ -146,7 +114,6 @@ class _Simulation:
         self.row = row
         self.n_points = n_points
         self.use_pixels = use_pixels
-        self.fast_render = fast_render
         # The goal-observable class: the plain one zeroes the goal in the state vector that some
         # experts read (assembly's peg position, for one).
         env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{row.name}-goal-observable"]()
@@ -158,87 +125,62 @@ class _Simulation:
 
         model, data = env.model, env.data
         cam = row.camera
-        self.cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam.name)
-        if self.cam_id < 0:
+        cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam.name)
+        if cam_id < 0:
             raise ValueError(f"task {row.name}: the MetaWorld model has no camera named {cam.name!r}")
         if cam.position is not None:
-            model.cam_pos[self.cam_id] = cam.position
+            model.cam_pos[cam_id] = cam.position
         if cam.upright:  # turn 180 degrees about the optical axis (the camera's z)
             quat = np.empty(4)
-            mujoco.mju_mulQuat(quat, model.cam_quat[self.cam_id].copy(), np.array([0.0, 0.0, 0.0, 1.0]))
-            model.cam_quat[self.cam_id] = quat
-        if fast_render:
-            model.vis.quality.offsamples = 0  # no multisampling (costly on a software renderer)
+            mujoco.mju_mulQuat(quat, model.cam_quat[cam_id].copy(), np.array([0.0, 0.0, 0.0, 1.0]))
+            model.cam_quat[cam_id] = quat
+        self.camera = MujocoCamera(
+            mujoco,
+            model,
+            cam_id,
+            image_size=image_size,
+            box=row.box,
+            n_points=n_points,
+            fast_render=fast_render,
+            label=f"task {row.name}, camera {cam.name}",
+        )
         mujoco.mj_forward(model, data)
-
-        fovy = float(model.cam_fovy[self.cam_id])
-        self.intrinsics = CameraIntrinsics.from_fovy(fovy, width=image_size, height=image_size)
-        self.rays = camera_rays(self.intrinsics)
-        try:
-            self.renderer = mujoco.Renderer(model, height=image_size, width=image_size)
-        except Exception as err:
-            raise _rendering_error(err) from err
         self.site_ids = [model.site(name).id for name in STATE_SITES]
         self.depth_renderer = None
         if depth_size is not None:  # a second renderer at a real depth camera's resolution
             height, width = depth_size
-            self.depth_intrinsics = CameraIntrinsics.from_fovy(fovy, width=width, height=height)
-            try:
-                self.depth_renderer = mujoco.Renderer(model, height=height, width=width)
-            except Exception as err:
-                raise _rendering_error(err) from err
+            self.depth_intrinsics = CameraIntrinsics.from_fovy(self.camera.fovy, width=width, height=height)
+            self.depth_renderer = MujocoCamera.make_renderer(model, height, width)
             self.depth_renderer.enable_depth_rendering()
+
+    @property
+    def cam_id(self) -> int:
+        return self.camera.cam_id
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.camera.intrinsics
 
     def render_depth(self) -> np.ndarray:
         """Metric depth (depth_height, depth_width) float32 metres from the depth-sized renderer."""
         self.depth_renderer.update_scene(self.env.data, camera=self.cam_id)
         return self.depth_renderer.render().copy()
 
-    def camera_pose(self) -> CameraPose:
-        data = self.env.data
-        return CameraPose.from_arrays(data.cam_xpos[self.cam_id], data.cam_xmat[self.cam_id])
-
-    def render(self, rgb: bool, depth: bool = True) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """RGB (H, W, 3) uint8 and metric depth (H, W) float32 of the current state, as asked."""
-        r = self.renderer
-        r.update_scene(self.env.data, camera=self.cam_id)
-        if self.fast_render:
-            for flag in _FAST_RENDER_OFF_FLAGS:
-                r.scene.flags[getattr(self._mujoco.mjtRndFlag, flag)] = False
-        image = r.render() if rgb else None  # render() returns a new array each call
-        depth_image = None
-        if depth:
-            r.enable_depth_rendering()
-            try:
-                depth_image = r.render()
-            finally:
-                r.disable_depth_rendering()
-        return image, depth_image
-
-    def pointcloud(self, depth: np.ndarray) -> np.ndarray:
-        """(H, W) depth -> (n_points, 3) float32."""
-        # Back-projection and crop in one pass: the same points as crop_to_box(depth_to_world_points(...)).
-        cropped = _world_points_in_box(depth, self.intrinsics, self.camera_pose(), self.row.box, self.rays)
-        try:
-            return sample_fixed_size(cropped, self.n_points, min_points=DEFAULT_MIN_POINTS, box=self.row.box)
-        except ValueError as err:
-            raise ValueError(f"task {self.row.name}, camera {self.row.camera.name}: {err}") from err
-
     def agent_pos(self) -> np.ndarray:
         xpos = self.env.data.site_xpos
         return np.concatenate([xpos[i] for i in self.site_ids]).astype(np.float32)
 
     def close(self) -> None:
-        self.renderer.close()
         if self.depth_renderer is not None:
             self.depth_renderer.close()
-        self.env.close()
+        super().close()
 
 
 class MetaWorldPointCloudEnv(PointCloudSimEnv):
     """One MetaWorld v3 task with DP3 observations (see the module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
+    demo_kwargs: ClassVar[dict[str, Any]] = {"terminate_on_success": False}
 
     def __init__(
         self,
@@ -269,8 +211,8 @@ class MetaWorldPointCloudEnv(PointCloudSimEnv):
             fast_render=fast_render,
             render_mode=render_mode,
             scene_stream=scene_stream,
-            state_dim=STATE_DIM,
-            action_dim=ACTION_DIM,
+            state_names=STATE_NAMES,
+            action_names=ACTION_NAMES,
             scene_round=scene_round,
         )
         self.terminate_on_success = terminate_on_success
@@ -292,31 +234,22 @@ class MetaWorldPointCloudEnv(PointCloudSimEnv):
         return _Simulation(self.row, self.n_points, self.image_size, self.use_pixels, self.fast_render, self.depth_size)
 
     def _observe(self) -> dict[str, np.ndarray]:
+        if not self.use_depth:
+            return super()._observe()
         sim = self._ensure_sim()
-        rgb, depth = sim.render(rgb=self.use_pixels, depth=not self.use_depth)
-        if self.use_depth:  # millimetres, (H, W, 1): what LeRobot's reader gives for a recorded depth camera
-            obs = {"depth": (sim.render_depth() * np.float32(1000.0))[..., None], "agent_pos": sim.agent_pos()}
-        else:
-            obs = {"pointcloud": sim.pointcloud(depth), "agent_pos": sim.agent_pos()}
+        rgb, _ = sim.render(rgb=self.use_pixels, depth=False)
+        # millimetres, (H, W, 1): what LeRobot's reader gives for a recorded depth camera
+        obs = {"depth": (sim.render_depth() * np.float32(1000.0))[..., None], "agent_pos": sim.agent_pos()}
         if rgb is not None:
             obs["pixels"] = rgb
         self._last_rgb = rgb
         return obs
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        super().reset(seed=seed)
-        sim = self._ensure_sim()
-        # MetaWorld's reset ignores its seed argument; the stream keeps demo and eval scenes apart, and an
-        # unseeded reset draws its scene from the stream too (never the simulator's own next draw).
-        sim.env.seed(simulator_seed(seed, self.scene_stream, self.np_random, self.scene_round))
-        self._raw_obs, _ = sim.env.reset()
+    def _reset_sim(self, sim: _Simulation, sim_seed: int) -> np.ndarray:
+        sim.env.seed(sim_seed)  # MetaWorld's reset ignores its seed argument
+        raw_obs, _ = sim.env.reset()
         sim._mujoco.mj_forward(sim.env.model, sim.env.data)  # some tasks move bodies in reset
-        self._steps = 0
-        self._success_steps = 0
-        self._needs_reset = False
-        return self._observe(), {"is_success": False, "success_steps": 0}
+        return raw_obs
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         act = self._checked_action(
@@ -405,44 +338,21 @@ class MetaWorldPointCloudEnvConfig(PointCloudEnvConfig):
     factory: ClassVar[type[PointCloudEnvFactory]] = MetaWorldPointCloudEnvFactory
     control_mode: ClassVar[str] = "delta"  # end-effector displacement and gripper
     robot_type: ClassVar[str] = "sawyer"
+    state_dim: ClassVar[int] = STATE_DIM
+    suite_name: ClassVar[str] = "MetaWorld v3"
 
     task: str = "assembly-v3"
     fps: int = CONTROL_FPS
     episode_length: int = 200
-    n_points: int = 512
-    image_size: int = 128
     use_pixels: bool = True
     terminate_on_success: bool = True
-    fast_render: bool = True
     use_depth: bool = False
     depth_height: int = 480
     depth_width: int = 640
     depth_key: str = "observation.images.corner2_depth"
-    features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
-    )
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {
-            ACTION: ACTION,
-            "pointcloud": OBS_POINTCLOUD,
-            "agent_pos": OBS_STATE,
-            "pixels": OBS_IMAGE,
-        }
-    )
 
     def __post_init__(self) -> None:
-        # Validates the names (one clear error with close matches) and spells them as the task table does, so that
-        # LeRobot's task groups (`make_env` splits `task`) are the env's own names.
-        self.task = ",".join(self.tasks)
-        # FeatureType has no point-cloud member; LeRobot's dataset code also types it STATE.
-        self.features["pointcloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 3))
-        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))
-        if self.use_pixels:
-            self.features["pixels"] = PolicyFeature(
-                type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
-            )
-        else:
-            self.features.pop("pixels", None)
+        super().__post_init__()
         if self.use_depth:  # the policy's depth step makes the point cloud
             del self.features["pointcloud"]
             self.features["depth"] = PolicyFeature(
@@ -450,22 +360,17 @@ class MetaWorldPointCloudEnvConfig(PointCloudEnvConfig):
             )
             self.features_map["depth"] = self.depth_key
 
-    @property
-    def tasks(self) -> list[str]:
-        names = [t.strip() for t in (self.task or "").split(",") if t.strip()]
-        if not names:
-            raise ValueError(f"env.task must name at least one MetaWorld v3 task, got {self.task!r}")
-        return [get_task(name).name for name in names]
+    def canonical_task(self, name: str) -> str:
+        return get_task(name).name
+
+    def action_dim(self) -> int:
+        return ACTION_DIM
 
     @property
     def gym_kwargs(self) -> dict[str, Any]:
         return {
-            "n_points": self.n_points,
-            "image_size": self.image_size,
-            "episode_length": self.episode_length,
-            "use_pixels": self.use_pixels,
+            **super().gym_kwargs,
             "terminate_on_success": self.terminate_on_success,
-            "fast_render": self.fast_render,
             "use_depth": self.use_depth,
             "depth_height": self.depth_height,
             "depth_width": self.depth_width,
