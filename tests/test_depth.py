@@ -22,7 +22,7 @@ KEY = "observation.images.top_depth"
 
 def converter(**kwargs) -> DepthToPointCloud:
     kwargs.setdefault("calibration", calibration())
-    return DepthToPointCloud(box=box_from_values(BOX), n_points=256, **kwargs)
+    return DepthToPointCloud.from_calibration(box=box_from_values(BOX), n_points=256, **kwargs)
 
 
 def test_points_lie_on_the_block_top():
@@ -145,7 +145,7 @@ def test_stride_intrinsics_keep_the_geometry():
 def test_errors_say_what_to_do(case, make_depth, kwargs, match):
     args = {"calibration": calibration(), "box": box_from_values(BOX), "n_points": 256, **kwargs}
     with pytest.raises(ValueError, match=match):
-        DepthToPointCloud(**args)(make_depth())
+        DepthToPointCloud.from_calibration(**args)(make_depth())
 
 
 def test_camera_file_errors(tmp_path):

@@ -47,7 +47,9 @@ def test_env_raw_depth_through_the_step_matches_the_env_points():
         ref, _ = native.reset(seed=3)
         assert set(obs) == {"depth", "agent_pos"} and obs["depth"].shape == (h, w, 1)
         assert obs["depth"].dtype == np.float32 and 300 < np.median(obs["depth"]) < 3000  # millimetres
-        step = DepthToPointCloud(calibration=metaworld_depth_camera(depth_env), box=get_task(TASK).box, pixel_stride=1)
+        step = DepthToPointCloud.from_calibration(
+            calibration=metaworld_depth_camera(depth_env), box=get_task(TASK).box, pixel_stride=1
+        )
         pts = step(obs["depth"])
         assert pts.shape == (512, 3)
         # The same scene through the depth step and through the env's own pipeline (128 x 128, square): every
@@ -204,7 +206,7 @@ def test_recorder_writes_per_frame_calibration_instead_of_a_camera_file(tmp_path
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_pocketdp3.camera import frame_calibration_keys
-    from lerobot_pocketdp3.depth import FrameCalibratedDepthToPointCloud
+    from lerobot_pocketdp3.depth import DepthToPointCloud
 
     root = tmp_path / "per-frame"
     info = record(
@@ -234,7 +236,7 @@ def test_recorder_writes_per_frame_calibration_instead_of_a_camera_file(tmp_path
     np.testing.assert_array_equal(item[k_key].numpy(), calib.intrinsics_matrix())
     np.testing.assert_array_equal(item[t_key].numpy(), calib.extrinsics_matrix())
     box = get_task(TASK).box
-    per_frame = FrameCalibratedDepthToPointCloud(box=box, pixel_stride=1)(item[DEPTH_KEY], item[k_key], item[t_key])
-    from_file = DepthToPointCloud(calibration=calib, box=box, pixel_stride=1)(item[DEPTH_KEY])
+    per_frame = DepthToPointCloud.per_frame(box=box, pixel_stride=1)(item[DEPTH_KEY], item[k_key], item[t_key])
+    from_file = DepthToPointCloud.from_calibration(calibration=calib, box=box, pixel_stride=1)(item[DEPTH_KEY])
     d = np.linalg.norm(per_frame[:, None] - from_file[None], axis=-1)
     assert max(d.min(0).mean(), d.min(1).mean()) < 1e-3  # the same surface (float32 matrices vs the file's floats)

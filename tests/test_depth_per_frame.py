@@ -28,7 +28,7 @@ from lerobot_pocketdp3.camera import (
     frame_calibration_keys,
 )
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
-from lerobot_pocketdp3.depth import DepthToPointCloud, FrameCalibratedDepthToPointCloud, box_from_values
+from lerobot_pocketdp3.depth import DepthToPointCloud, box_from_values
 from lerobot_pocketdp3.pointcloud import CameraIntrinsics
 from lerobot_pocketdp3.processor_pocketdp3 import DepthToPointCloudStep
 
@@ -67,8 +67,8 @@ def test_per_frame_points_equal_the_camera_file_points():
     """The same depth and calibration give the same points bit for bit, one frame or a (B, T) stack of them."""
     c = calib()
     depth = depth_raw(c)  # (H, W, 1) uint16
-    ref = DepthToPointCloud(calibration=c, **step_kwargs())(depth)
-    conv = FrameCalibratedDepthToPointCloud(**step_kwargs())
+    ref = DepthToPointCloud.from_calibration(calibration=c, **step_kwargs())(depth)
+    conv = DepthToPointCloud.per_frame(**step_kwargs())
     k, t = c.intrinsics_matrix(), c.extrinsics_matrix()
     np.testing.assert_array_equal(conv(depth, k, t), ref)
     stack = np.broadcast_to(depth[..., 0][None, None], (2, 3, H, W))[:, :, None]  # (B, T, 1, H, W)
@@ -84,10 +84,10 @@ def test_each_frame_uses_its_own_calibration():
     frames = np.stack([np.round(depth_metres(calib(o), offset=o) * 1000).astype(np.uint16) for o in OFFSETS])
     ks = np.stack([calib(o).intrinsics_matrix() for o in OFFSETS])
     ts = np.stack([calib(o).extrinsics_matrix() for o in OFFSETS])
-    pts = FrameCalibratedDepthToPointCloud(**step_kwargs())(frames, ks, ts)
+    pts = DepthToPointCloud.per_frame(**step_kwargs())(frames, ks, ts)
     np.testing.assert_allclose(pts[..., 2], BLOCK_TOP, atol=1e-6)
     assert np.abs(pts[..., :2]).max() <= BLOCK_HALF + 0.01
-    wrong = FrameCalibratedDepthToPointCloud(**step_kwargs())(frames, ks[[0, 0]], ts[[0, 0]])
+    wrong = DepthToPointCloud.per_frame(**step_kwargs())(frames, ks[[0, 0]], ts[[0, 0]])
     assert np.abs(wrong[1, :, 0] + OFFSETS[1][0]).max() <= BLOCK_HALF + 0.01  # one calibration: block moved
 
 
@@ -142,9 +142,9 @@ def test_step_and_config_errors():
     with pytest.raises(ValueError, match="depth_scale` is for per-frame"):
         DepthToPointCloudStep(depth_key=KEY, camera=calib().to_dict(), box=list(BOX), depth_scale=1e-3)
     with pytest.raises(ValueError, match="shapes"):
-        FrameCalibratedDepthToPointCloud(**step_kwargs())(np.zeros((H, W)), np.eye(3), np.eye(3))
+        DepthToPointCloud.per_frame(**step_kwargs())(np.zeros((H, W)), np.eye(3), np.eye(3))
     with pytest.raises(ValueError, match="does not fit calibration for leading axes"):
-        FrameCalibratedDepthToPointCloud(**step_kwargs())(np.zeros((2, H, W)), np.zeros((3, 3, 3)), np.zeros((3, 4, 4)))
+        DepthToPointCloud.per_frame(**step_kwargs())(np.zeros((2, H, W)), np.zeros((3, 3, 3)), np.zeros((3, 4, 4)))
     features = {
         KEY: {"dtype": "video", "shape": [H, W, 1], "info": {"is_depth_map": True}},
         **frame_calibration_features("top"),

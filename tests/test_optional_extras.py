@@ -35,7 +35,7 @@ for step in ("pocketdp3_depth_to_pointcloud", "pocketdp3_pointcloud_batch"):
 
 from depth_scene import BOX, calibration, depth_raw
 from lerobot_pocketdp3.depth import DepthToPointCloud, box_from_values
-assert DepthToPointCloud(calibration(), box_from_values(BOX))(depth_raw()).shape == (512, 3)
+assert DepthToPointCloud.from_calibration(calibration(), box_from_values(BOX))(depth_raw()).shape == (512, 3)
 
 from lerobot.envs import make_env
 from lerobot_pocketdp3.envs.metaworld import MetaWorldPointCloudEnvConfig

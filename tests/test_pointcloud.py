@@ -141,7 +141,7 @@ def test_fps_search_height_keeps_the_start_and_the_points(n_points, search_h):
 def test_pipeline_refuses_a_tree_height_below_one(field):
     intr = CameraIntrinsics.from_fovy(45.0, 8, 8)
     pose = CameraPose(position=(0, 0, 1), rotation=((1, 0, 0), (0, 1, 0), (0, 0, 1)))
-    with pytest.raises(ValueError, match=rf"{field} must be at least 1, got 0"):
+    with pytest.raises(ValueError, match=rf"{field} must be (None or )?a positive integer, got {field}=0"):
         PointCloudPipeline(intr, pose, CropBox(low=(0, 0, 0), high=(1, 1, 1)), **{field: 0})
 
 
@@ -290,7 +290,7 @@ def test_depth_step_gives_the_dense_points(stride, source):
     """The depth step (windowed back-projection) against the stages it replaces: every kept pixel back-projected,
     cropped, thinned, sampled."""
     calib = calibration()
-    conv = DepthToPointCloud(
+    conv = DepthToPointCloud.from_calibration(
         calibration=calib, box=box_from_values(BOX), n_points=128, pixel_stride=stride, max_points_before_fps=1024
     )
     for seed in range(2):
@@ -306,7 +306,10 @@ def test_depth_step_fps_search_height_is_an_option():
     calib = calibration()
     kwargs = {"calibration": calib, "box": box_from_values(BOX), "n_points": 128}
     frame = depth_raw(calib)[..., 0]
-    default, lower = DepthToPointCloud(**kwargs), DepthToPointCloud(**kwargs, fps_search_height=4)
+    default, lower = (
+        DepthToPointCloud.from_calibration(**kwargs),
+        DepthToPointCloud.from_calibration(**kwargs, fps_search_height=4),
+    )
     assert default.fps_search_height is None
     want = default.convert_frame(frame)
     # The same start point either way; the rest is exact FPS from it (equal unless float32 ties part them).
@@ -314,4 +317,4 @@ def test_depth_step_fps_search_height_is_an_option():
     np.testing.assert_array_equal(got[0], want[0])
     assert len(np.unique(got, axis=0)) == 128
     with pytest.raises(ValueError, match="fps_search_height must be None or a positive integer"):
-        DepthToPointCloud(**kwargs, fps_search_height=0)
+        DepthToPointCloud.from_calibration(**kwargs, fps_search_height=0)

@@ -21,7 +21,7 @@ from lerobot_pocketdp3.calibrate import main as calibrate_main
 from lerobot_pocketdp3.camera import CameraCalibration, read_dataset_calibration
 from lerobot_pocketdp3.cameras import RealSenseCalibratedCamera, RealSenseCalibratedCameraConfig
 from lerobot_pocketdp3.cameras.realsense import rotate_intrinsics
-from lerobot_pocketdp3.depth import DepthToPointCloud, FrameCalibratedDepthToPointCloud, box_from_values
+from lerobot_pocketdp3.depth import DepthToPointCloud, box_from_values
 
 KEY = "observation.images.top_depth"
 
@@ -163,7 +163,7 @@ def test_camera_calibration_goes_into_the_dataset(fake_rs, tmp_path, model, dept
         assert read_dataset_calibration(root, KEY) is None  # nothing stored behind LeRobot's back
         assert calibrate_main(["--root", str(root), "--depth-key", KEY, "--camera-file", str(cam_file)]) == 0
         assert read_dataset_calibration(root, KEY) == calib
-        step = DepthToPointCloud(
+        step = DepthToPointCloud.from_calibration(
             calibration=read_dataset_calibration(root, KEY), box=box_from_values(BOX), n_points=128
         )
         pts = step(depth_mm)
@@ -173,7 +173,7 @@ def test_camera_calibration_goes_into_the_dataset(fake_rs, tmp_path, model, dept
         np.testing.assert_array_equal(k, calib.intrinsics_matrix())
         np.testing.assert_array_equal(t, calib.extrinsics_matrix())
         assert read_dataset_calibration(root, KEY) is None
-        step = FrameCalibratedDepthToPointCloud(box=box_from_values(BOX), n_points=128, depth_scale=depth_scale)
+        step = DepthToPointCloud.per_frame(box=box_from_values(BOX), n_points=128, depth_scale=depth_scale)
         pts = step(depth_mm, k, t)
     np.testing.assert_allclose(pts[:, 2], BLOCK_TOP, atol=3e-3)  # codec: ~1.5 mm per code at 0.9 m
 

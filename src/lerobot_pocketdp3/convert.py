@@ -44,7 +44,7 @@ from lerobot_pocketdp3.camera import (
     read_dataset_calibration,
 )
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
-from lerobot_pocketdp3.depth import DepthToPointCloud, FrameCalibratedDepthToPointCloud, box_from_values
+from lerobot_pocketdp3.depth import BAKED_SETTINGS, DepthToPointCloud, box_from_values
 
 __all__ = ["DEPTH_SOURCE_INFO_KEY", "ConvertResult", "convert", "main"]
 
@@ -103,15 +103,19 @@ def convert(
         raise KeyError(f"{root} has no feature {depth_key!r}; its depth features are {depth}")
     if OBS_POINTCLOUD in features:
         raise ValueError(f"{root} already has {OBS_POINTCLOUD!r}; convert the dataset that holds only depth")
+    # Millimetre float depth (LeRobot's reader), the settings recorded with the points (BAKED_SETTINGS).
+    settings = {
+        "n_points": n_points,
+        "pixel_stride": pixel_stride,
+        "max_points_before_fps": max_points_before_fps,
+        "float_unit": "mm",
+    }
     frame_keys = dataset_frame_calibration_keys(features, depth_key) if camera_file is None else None
     if frame_keys is not None:
         k_key, t_key = frame_keys
-        per_frame = FrameCalibratedDepthToPointCloud(
-            box=box_from_values(box),
-            n_points=n_points,
-            pixel_stride=pixel_stride,
-            max_points_before_fps=max_points_before_fps,
-            float_unit="mm",
+        converter = DepthToPointCloud.per_frame(
+            box_from_values(box),
+            **settings,
             depth_scale=1e-3 if depth_scale is None else float(depth_scale),
             name=depth_key,
             intrinsics_name=k_key,
@@ -120,7 +124,7 @@ def convert(
         calibration: dict[str, Any] = {"intrinsics_key": k_key, "extrinsics_key": t_key, "depth_scale": depth_scale}
 
         def step(item: dict) -> np.ndarray:
-            return per_frame(item[depth_key].numpy(), item[k_key].numpy(), item[t_key].numpy())
+            return converter(item[depth_key].numpy(), item[k_key].numpy(), item[t_key].numpy())
 
     else:
         if depth_scale is not None:
@@ -136,15 +140,7 @@ def convert(
                     f"{root} stores no camera file with {depth_key!r} and no per-frame calibration: pass "
                     "--camera-file, or write it into the dataset with `python -m lerobot_pocketdp3.calibrate`"
                 )
-        converter = DepthToPointCloud(
-            calibration=calib,
-            box=box_from_values(box),
-            n_points=n_points,
-            pixel_stride=pixel_stride,
-            max_points_before_fps=max_points_before_fps,
-            float_unit="mm",
-            name=depth_key,
-        )
+        converter = DepthToPointCloud.from_calibration(calib, box_from_values(box), **settings, name=depth_key)
         calibration = {"camera": calib.to_dict()}
 
         def step(item: dict) -> np.ndarray:
@@ -154,10 +150,7 @@ def convert(
         "depth_key": depth_key,
         "depth_shape": list(features[depth_key]["shape"]),
         **calibration,
-        "box": [float(v) for v in box],
-        "n_points": n_points,
-        "pixel_stride": pixel_stride,
-        "max_points_before_fps": max_points_before_fps,
+        **{name: converter.settings.to_values()[name] for name in BAKED_SETTINGS},
         "source_repo_id": repo_id,
     }
     new_features = {k: dict(ft) for k, ft in features.items() if k not in _DEFAULT_KEYS}

@@ -311,6 +311,22 @@ class DepthToPointCloud:
         return self.settings.fps_tree_height
 
     @property
+    def fps_search_height(self) -> int | None:
+        return self.settings.fps_search_height
+
+    @property
+    def pixel_stride(self) -> int:
+        return self.settings.pixel_stride
+
+    @property
+    def max_points_before_fps(self) -> int | None:
+        return self.settings.max_points_before_fps
+
+    @property
+    def float_unit(self) -> str:
+        return self.settings.float_unit
+
+    @property
     def intrinsics(self) -> CameraIntrinsics:
         return self._camera_intrinsics()
 
@@ -335,7 +351,12 @@ class DepthToPointCloud:
         """(H', W', 3) unit-depth rays of the strided pixels."""
         return camera_rays(self.strided_intrinsics)
 
-    def windows(self, pose: CameraPose | None = None) -> BoxWindows:
+    @property
+    def windows(self) -> BoxWindows:
+        """The strided pixels' depth windows of the crop box for the settings' pose (built on first use)."""
+        return self.windows_for(self.pose)
+
+    def windows_for(self, pose: CameraPose | None = None) -> BoxWindows:
         """The strided pixels' depth windows of the crop box for ``pose`` (None: the settings'), built once per pose."""
         pose = self.pose if pose is None else pose
         cached = self._windows
@@ -368,7 +389,7 @@ class DepthToPointCloud:
         h, w = self.strided_intrinsics.height, self.strided_intrinsics.width
         if d.shape != (h, w):
             raise ValueError(f"depth has shape {d.shape} but the intrinsics are for (H, W) = ({h}, {w})")
-        windows = self.windows(pose)
+        windows = self.windows_for(pose)
         points, depths = windows.back_project(d)
         return np.compress(windows.inside(points, depths), points, axis=0)
 
@@ -393,7 +414,7 @@ class DepthToPointCloud:
         :func:`~lerobot_pocketdp3.pointcloud.sample_fixed_size`'s ValueError."""
         s = self.settings
         t1 = time.perf_counter()
-        windows = self.windows(pose)
+        windows = self.windows_for(pose)
         points, depths = windows.back_project(np.asarray(metres).astype(np.float32, copy=False))
         t2 = time.perf_counter()
         cropped = np.compress(windows.inside(points, depths), points, axis=0)

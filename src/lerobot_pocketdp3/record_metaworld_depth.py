@@ -222,20 +222,18 @@ def _fidelity(root: Path, repo_id: str, calib: CameraCalibration, checks: list[t
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_pocketdp3.depth import DepthToPointCloud
-    from lerobot_pocketdp3.pointcloud import camera_rays
 
     ds = LeRobotDataset(repo_id, root=root)
-    intr, pose = calib.intrinsics, calib.pose()
-    rays = camera_rays(intr)
-    rot, pos = pose.rotation_array.astype(np.float32), pose.position_array.astype(np.float32)
-    step = DepthToPointCloud(calibration=calib, box=box, n_points=512)
+    step = DepthToPointCloud.from_calibration(calib, box, n_points=512)
+    # Every pixel, metres: the points of the pixels valid in both depths, in pixel order, to compare pixel by pixel.
+    pixels = DepthToPointCloud.from_calibration(calib, box, pixel_stride=1, float_unit="m", max_points_before_fps=None)
     errors, rel, chamfers, depths = [], [], [], []
     for index, sim_m in checks:
         dec_mm = ds[index][DEPTH_KEY].numpy()[0]  # (1, H, W) float32 mm -> (H, W)
         dec_m = dec_mm / 1000.0
         valid = (sim_m > 0) & (dec_m > 0) & np.isfinite(dec_m)
-        p_sim = (rays[valid] * sim_m[valid][:, None]) @ rot.T + pos
-        p_dec = (rays[valid] * dec_m[valid][:, None]) @ rot.T + pos
+        p_sim = pixels.world_points(np.where(valid, sim_m, 0))
+        p_dec = pixels.world_points(np.where(valid, dec_m, 0))
         inside = np.all((p_sim >= np.asarray(box.low)) & (p_sim <= np.asarray(box.high)), axis=1)
         err = np.linalg.norm(p_dec - p_sim, axis=1)[inside]
         errors.append(err)

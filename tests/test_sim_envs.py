@@ -1,0 +1,156 @@
+"""The contract every simulated suite keeps (MetaWorld and Adroit through the same tests): observations, the one
+depth -> points converter, seeded and unseeded resets in the scene stream, the rendering error, dataset features
+that match the observation, pickling, and vector envs built from the suite's LeRobot config. Real MuJoCo
+rendering (``MUJOCO_GL=egl``)."""
+
+from __future__ import annotations
+
+import copy
+import pickle
+
+import numpy as np
+import pytest
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+
+from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
+from lerobot_pocketdp3.depth import DepthToPointCloud
+from lerobot_pocketdp3.envs import (
+    AdroitPointCloudEnv,
+    AdroitPointCloudEnvConfig,
+    MetaWorldPointCloudEnv,
+    MetaWorldPointCloudEnvConfig,
+    RenderingUnavailableError,
+)
+from lerobot_pocketdp3.envs.scenes import DEMO_STREAM, EVAL_STREAM, SCENES_PER_ROUND, scene_seed
+
+# suite: (env class, config class, a fast task, state size, action size)
+SUITES = {
+    "metaworld": (MetaWorldPointCloudEnv, MetaWorldPointCloudEnvConfig, "reach-v3", 9, 4),
+    "adroit": (AdroitPointCloudEnv, AdroitPointCloudEnvConfig, "pen", 24, 24),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(SUITES))
+def suite(request):
+    return request.param
+
+
+@pytest.fixture(scope="module")
+def env(suite):
+    env_class, _, task, _, _ = SUITES[suite]
+    e = env_class(task, use_pixels=True, image_size=96)
+    yield e
+    e.close()
+
+
+def test_observation_keys_shapes_and_dtypes(suite, env):
+    _, _, _, state_dim, action_dim = SUITES[suite]
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {"pointcloud", "agent_pos", "pixels"}
+    assert obs["pointcloud"].shape == (512, 3) and obs["pointcloud"].dtype == np.float32
+    assert obs["agent_pos"].shape == (state_dim,) and obs["agent_pos"].dtype == np.float32
+    assert obs["pixels"].shape == (96, 96, 3) and obs["pixels"].dtype == np.uint8
+    assert env.observation_space.contains(obs) and env.action_space.shape == (action_dim,)
+    assert info == {"is_success": False, "success_steps": 0}
+    box = env.row.box
+    assert np.all(obs["pointcloud"] >= np.float32(box.low)) and np.all(obs["pointcloud"] <= np.float32(box.high))
+    obs, reward, terminated, truncated, info = env.step(np.zeros(action_dim, dtype=np.float32))
+    assert env.observation_space.contains(obs) and isinstance(reward, float) and isinstance(info["is_success"], bool)
+    assert env.render().shape == (96, 96, 3)
+    with pytest.raises(ValueError, match=rf"action must have shape \({action_dim},\), got \(3,\)"):
+        env.step(np.zeros(3))
+
+
+def test_points_are_the_converters_of_the_rendered_depth(env):
+    obs, _ = env.reset(seed=1)
+    sim = env._sim
+    _, depth = sim.render(rgb=False)
+    assert isinstance(sim.camera.points, DepthToPointCloud)
+    np.testing.assert_array_equal(obs["pointcloud"], sim.camera.points.from_metres(depth, sim.camera_pose()))
+
+
+def test_seeded_reset_is_reproducible(env):
+    a, _ = env.reset(seed=3)
+    state_a = env.expert_observation.copy()
+    env.step(np.zeros(env.action_dim))
+    b, _ = env.reset(seed=3)
+    c, _ = env.reset(seed=4)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+    assert not np.array_equal(state_a, env.expert_observation)  # another scene
+    assert not np.array_equal(a["pointcloud"], c["pointcloud"]) or not np.array_equal(a["pixels"], c["pixels"])
+
+
+def test_unseeded_reset_draws_its_scene_from_the_scene_stream(env, monkeypatch):
+    seeds = []
+    reset_sim = env._reset_sim
+    monkeypatch.setattr(env, "_reset_sim", lambda sim, sim_seed: seeds.append(sim_seed) or reset_sim(sim, sim_seed))
+    env.reset(seed=5)
+    rng = copy.deepcopy(env.np_random)
+    unseeded, _ = env.reset()
+    scene = int(rng.integers(0, SCENES_PER_ROUND))
+    assert seeds == [scene_seed(5, EVAL_STREAM), scene_seed(scene, EVAL_STREAM)]
+    seeded, _ = env.reset(seed=scene)  # the same scene, asked for by its number
+    np.testing.assert_array_equal(unseeded["pointcloud"], seeded["pointcloud"])
+
+
+def test_rendering_unavailable_is_one_clear_error(suite, monkeypatch):
+    # A machine without EGL cannot be made here: the renderer's constructor fails as mujoco's does without GL.
+    import mujoco
+
+    def no_gl(*args, **kwargs):
+        raise mujoco.FatalError("gladLoadGL error")
+
+    monkeypatch.setattr(mujoco, "Renderer", no_gl)
+    env_class, _, task, _, _ = SUITES[suite]
+    e = env_class(task)
+    with pytest.raises(RenderingUnavailableError, match=r"MUJOCO_GL=.*gladLoadGL error.*MUJOCO_GL=egl.*libegl1"):
+        e.reset(seed=0)
+
+
+def test_dataset_features_match_the_observation(env):
+    obs, _ = env.reset(seed=0)
+    features = env.dataset_features()
+    assert list(features) == [OBS_POINTCLOUD, OBS_STATE, OBS_IMAGE, ACTION]
+    for key, value in ((OBS_POINTCLOUD, obs["pointcloud"]), (OBS_STATE, obs["agent_pos"]), (OBS_IMAGE, obs["pixels"])):
+        assert tuple(features[key]["shape"]) == value.shape, key
+    assert features[OBS_STATE]["dtype"] == features[OBS_POINTCLOUD]["dtype"] == "float32"
+    assert len(features[OBS_STATE]["names"]) == obs["agent_pos"].shape[0]
+    assert features[ACTION]["shape"] == env.action_space.shape == (len(features[ACTION]["names"]),)
+    assert OBS_IMAGE not in env.dataset_features(include_image=False)
+
+
+def test_env_is_lazy_pickles_and_demonstration_envs_use_the_demo_stream(suite):
+    env_class, _, task, _, _ = SUITES[suite]
+    e = env_class(task, scene_stream=DEMO_STREAM)
+    assert e._sim is None  # no simulator, no GL context until the first reset
+    clone = pickle.loads(pickle.dumps(e))
+    assert clone.task == e.task and clone._sim is None and clone.scene_stream == DEMO_STREAM
+    demo = env_class.for_demonstrations(task, n_points=256, image_size=64, episode_length=7, use_pixels=False)
+    assert (demo.scene_stream, demo.n_points, demo.episode_length, demo.use_pixels) == (DEMO_STREAM, 256, 7, False)
+    assert getattr(demo, "terminate_on_success", False) is False  # whole episodes
+
+
+def test_vector_env_from_the_config_matches_its_features(suite):
+    from lerobot.envs import make_env
+
+    from lerobot_pocketdp3.compat import policy_observation
+
+    _, config_class, task, state_dim, action_dim = SUITES[suite]
+    cfg = config_class(task=task, episode_length=3, use_pixels=True, image_size=64)
+    assert cfg.features["pointcloud"].shape == (512, 3) and cfg.features["agent_pos"].shape == (state_dim,)
+    assert cfg.features["pixels"].shape == (64, 64, 3) and cfg.features[ACTION].shape == (action_dim,)
+    vec = make_env(cfg, n_envs=2)[task][0]
+    try:
+        obs, _ = vec.reset(seed=[0, 1])
+        batch = policy_observation(vec, obs)
+        assert batch["observation.pointcloud"].shape == (2, 512, 3)
+        assert batch["observation.state"].shape == (2, state_dim)
+        assert batch["observation.image"].shape == (2, 3, 64, 64)
+        assert vec.call("_max_episode_steps") == (3, 3)
+        assert not np.array_equal(batch["observation.pointcloud"][0], batch["observation.pointcloud"][1])
+        for _ in range(3):
+            _, _, terminated, truncated, info = vec.step(np.zeros((2, action_dim), dtype=np.float32))
+        assert (truncated | terminated).all() and info["is_success"].shape == (2,)
+    finally:
+        vec.close()
