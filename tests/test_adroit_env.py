@@ -1,13 +1,12 @@
-"""The Adroit point-cloud env: task table, observations per task, seeding, scene streams, errors, LeRobot config."""
+"""The Adroit point-cloud env: task table, observations per task, door placement, errors, LeRobot config (the
+contract it shares with MetaWorld is tests/test_sim_envs.py)."""
 
 from __future__ import annotations
-
-import pickle
 
 import numpy as np
 import pytest
 
-from lerobot_pocketdp3.envs import AdroitPointCloudEnv, AdroitPointCloudEnvConfig, RenderingUnavailableError
+from lerobot_pocketdp3.envs import AdroitPointCloudEnv, AdroitPointCloudEnvConfig
 from lerobot_pocketdp3.envs import adroit as adroit_mod
 from lerobot_pocketdp3.envs.adroit_tasks import TASKS, get_task
 
@@ -41,13 +40,6 @@ def test_close_match_is_suggested():
         get_task("adroit-dor")
 
 
-def test_env_is_lazy_and_pickles():
-    e = AdroitPointCloudEnv("hammer", scene_stream="demo")
-    assert e._sim is None  # no simulator, no GL context until the first reset
-    clone = pickle.loads(pickle.dumps(e))
-    assert clone.task == "hammer" and clone._sim is None and clone.scene_stream == "demo"
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("task", sorted(SHAPES))
 def test_observations_per_task(task):
@@ -77,19 +69,14 @@ def test_observations_per_task(task):
 
 
 @pytest.mark.slow
-def test_seeded_reset_is_reproducible_and_streams_differ():
+def test_seed_places_the_door_and_streams_differ():
     env = AdroitPointCloudEnv("door")
     demo = AdroitPointCloudEnv("door", scene_stream="demo")
     try:
         a, _ = env.reset(seed=3)
         door_a = env._sim.env.model.body_pos[env._sim.env.door_body_id].copy()
-        env.step(np.zeros(28))
-        b, _ = env.reset(seed=3)
-        door_b = env._sim.env.model.body_pos[env._sim.env.door_body_id].copy()
-        c, _ = env.reset(seed=4)
+        env.reset(seed=4)
         door_c = env._sim.env.model.body_pos[env._sim.env.door_body_id].copy()
-        np.testing.assert_array_equal(a["pointcloud"], b["pointcloud"])
-        np.testing.assert_array_equal(door_a, door_b)
         assert not np.allclose(door_a, door_c)
         # The demo stream's scene 3 is another scene than the eval stream's scene 3 (2*3 vs 2*3+1).
         d, _ = demo.reset(seed=3)
@@ -123,20 +110,6 @@ def test_expert_succeeds_on_a_seeded_episode_and_success_is_scored_at_the_end():
         env.close()
 
 
-def test_rendering_unavailable_says_what_to_set(monkeypatch):
-    # A machine without EGL cannot be made here: the renderer's constructor is replaced by one that fails as
-    # mujoco's does without a GL driver.
-    import mujoco
-
-    def no_gl(*args, **kwargs):
-        raise mujoco.FatalError("gladLoadGL error")
-
-    monkeypatch.setattr(mujoco, "Renderer", no_gl)
-    env = AdroitPointCloudEnv("pen")
-    with pytest.raises(RenderingUnavailableError, match="MUJOCO_GL=egl"):
-        env.reset(seed=0)
-
-
 def test_missing_gymnasium_robotics_names_the_extra(monkeypatch):
     # gymnasium-robotics is installed here; the check is made to see it missing.
     import importlib.util
@@ -167,24 +140,3 @@ def test_lerobot_config_features_follow_the_task():
         AdroitPointCloudEnvConfig(task="door,hammer")
     with pytest.raises(ValueError, match="episode_length must be >= 0"):
         AdroitPointCloudEnvConfig(task="door", episode_length=-1)
-
-
-@pytest.mark.slow
-def test_make_env_gives_a_vector_env_of_the_task():
-    from lerobot.envs import make_env
-
-    from lerobot_pocketdp3.compat import policy_observation
-
-    cfg = AdroitPointCloudEnvConfig(task="pen", episode_length=3, image_size=64)
-    envs = make_env(cfg, n_envs=2)
-    vec = envs["pen"][0]
-    try:
-        obs, _ = vec.reset(seed=[0, 1])
-        batch = policy_observation(vec, obs)
-        assert batch["observation.pointcloud"].shape == (2, 512, 3) and batch["observation.state"].shape == (2, 24)
-        assert not np.array_equal(batch["observation.pointcloud"][0], batch["observation.pointcloud"][1])
-        for _ in range(3):
-            obs, _, terminated, truncated, info = vec.step(np.zeros((2, 24), dtype=np.float32))
-        assert truncated.all() and not terminated.any()
-    finally:
-        vec.close()

@@ -10,11 +10,11 @@ from lerobot_pocketdp3.envs.adroit import (  # noqa: E402
     AdroitPointCloudEnvFactory,
 )
 from lerobot_pocketdp3.envs.adroit_tasks import is_adroit_task  # noqa: E402
+from lerobot_pocketdp3.envs.base import RenderingUnavailableError  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld import (  # noqa: E402
     MetaWorldPointCloudEnv,
     MetaWorldPointCloudEnvConfig,
     MetaWorldPointCloudEnvFactory,
-    RenderingUnavailableError,
 )
 from lerobot_pocketdp3.envs.metaworld_tasks import TASKS, MetaWorldTask, get_task  # noqa: E402
 

@@ -161,10 +161,6 @@ class _AdroitSimulation(MujocoSimulation):
     def render_data(self) -> Any:
         return self._render_data
 
-    @property
-    def cam_id(self) -> int:
-        return self.camera.cam_id
-
     def _before_render(self) -> None:
         """Copy the simulator's pose and per-episode placements into the render model; forward kinematics."""
         m, d = self.env.model, self.env.data

@@ -202,6 +202,14 @@ class MujocoSimulation:
         self._before_render()
         return self.camera.render(self.render_data, rgb, depth)
 
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.camera.intrinsics
+
+    @property
+    def cam_id(self) -> int:
+        return self.camera.cam_id
+
     def camera_pose(self) -> CameraPose:
         return self.camera.pose(self.render_data)
 

@@ -153,14 +153,6 @@ class _Simulation(MujocoSimulation):
             self.depth_renderer = MujocoCamera.make_renderer(model, height, width)
             self.depth_renderer.enable_depth_rendering()
 
-    @property
-    def cam_id(self) -> int:
-        return self.camera.cam_id
-
-    @property
-    def intrinsics(self) -> CameraIntrinsics:
-        return self.camera.intrinsics
-
     def render_depth(self) -> np.ndarray:
         """Metric depth (depth_height, depth_width) float32 metres from the depth-sized renderer."""
         self.depth_renderer.update_scene(self.env.data, camera=self.cam_id)
