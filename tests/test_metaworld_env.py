@@ -48,7 +48,7 @@ def test_state_is_the_gripper_sites_and_a_wrong_action_names_the_collector(env):
     obs, _ = env.reset(seed=0)
     assert np.linalg.norm(obs["agent_pos"][3:6] - obs["agent_pos"][6:9]) < 0.15  # the two fingers
     np.testing.assert_array_equal(
-        obs["agent_pos"], np.concatenate([env._sim.env.data.site_xpos[i] for i in env._sim.site_ids])
+        obs["agent_pos"], np.concatenate([env._sim.env.data.site_xpos[i] for i in env._sim.site_ids]).astype(np.float32)
     )
     assert env._max_episode_steps == 200
     with pytest.raises(ValueError, match=r"action must have shape \(4,\), got \(3,\).*lerobot-pocketdp3-collect"):

@@ -42,7 +42,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from functools import cached_property
 from typing import Any
 
@@ -237,6 +237,9 @@ def _check_metres(d: NDArray[np.float32], frame: NDArray, settings: PointCloudSe
     return valid.size
 
 
+_READ_THROUGH = frozenset(f.name for f in fields(PointCloudSettings)) - {"intrinsics", "pose"}
+
+
 class DepthToPointCloud:
     """Depth frames -> (..., n_points, 3) float32 points in the robot base frame (see the module docstring).
 
@@ -294,37 +297,12 @@ class DepthToPointCloud:
         """Whether every frame brings its own intrinsics and extrinsics."""
         return self.settings.intrinsics is None
 
-    @property
-    def box(self) -> CropBox:
-        return self.settings.box
-
-    @property
-    def n_points(self) -> int:
-        return self.settings.n_points
-
-    @property
-    def min_points(self) -> int:
-        return self.settings.min_points
-
-    @property
-    def fps_tree_height(self) -> int:
-        return self.settings.fps_tree_height
-
-    @property
-    def fps_search_height(self) -> int | None:
-        return self.settings.fps_search_height
-
-    @property
-    def pixel_stride(self) -> int:
-        return self.settings.pixel_stride
-
-    @property
-    def max_points_before_fps(self) -> int | None:
-        return self.settings.max_points_before_fps
-
-    @property
-    def float_unit(self) -> str:
-        return self.settings.float_unit
+    def __getattr__(self, name: str) -> Any:
+        """The settings read through: ``box``, ``n_points``, ``pixel_stride``, ``fps_search_height``, ..."""
+        settings = self.__dict__.get("settings")
+        if settings is not None and name in _READ_THROUGH:
+            return getattr(settings, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def intrinsics(self) -> CameraIntrinsics:

@@ -4,7 +4,8 @@ Built on gymnasium-robotics' ``AdroitHand*-v1`` envs (the ``adroit`` extra: ``pi
 'lerobot_policy_pocketdp3[adroit]'``). Observation dict (one env; a vector env adds a leading batch axis):
 
 * ``pointcloud``: (N, 3) float32 world-frame points, N = ``n_points`` (512), from the task's depth camera
-  (``mujoco.Renderer`` depth in metres) through :mod:`lerobot_pocketdp3.pointcloud`, cropped to the task's box;
+  (``mujoco.Renderer`` depth in metres) through the one depth -> points converter
+  (:class:`lerobot_pocketdp3.depth.DepthToPointCloud`), cropped to the task's box;
 * ``agent_pos``: (24,) float32, DP3's hand joints (a slice of ``qpos``, per task);
 * ``pixels``: (H, W, 3) uint8 RGB from the same camera, present when ``use_pixels`` (off by default).
 
@@ -25,7 +26,8 @@ time through ``mujoco.MjSpec`` with that camera added, and each frame the simula
 model changes (body, geom and site placement) are copied into that render-only model before rendering.
 
 The simulator and renderer are built on the first ``reset()``, so the env object is cheap and pickles into
-LeRobot's async (forkserver) vector envs. With LeRobot: ``--env.type=adroit_pointcloud --env.task=door``.
+LeRobot's async (forkserver) vector envs. Rendering, its errors, the scene streams and the LeRobot config body are
+:mod:`lerobot_pocketdp3.envs.base`'s, shared with MetaWorld. With LeRobot: ``--env.type=adroit_pointcloud --env.task=door``.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ import gymnasium as gym
 import numpy as np
 from lerobot.envs.configs import EnvConfig
 
+from lerobot_pocketdp3.envs import base
 from lerobot_pocketdp3.envs.adroit_tasks import (
     DEFAULT_SUCCESS_RULE,
     SUCCESS_RULES,
@@ -45,19 +48,6 @@ from lerobot_pocketdp3.envs.adroit_tasks import (
     get_success_rule,
     get_task,
 )
-from lerobot_pocketdp3.envs.base import (
-    GYM_NAMESPACE,
-    MujocoCamera,
-    MujocoSimulation,
-    PointCloudEnvConfig,
-    PointCloudEnvFactory,
-    PointCloudSimEnv,
-    RenderingUnavailableError,
-    import_mujoco,
-    register_gym_env,
-    require_modules,
-)
-from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream
 
 __all__ = [
     "ADROIT_EXTRA_HINT",
@@ -68,7 +58,6 @@ __all__ = [
     "AdroitPointCloudEnv",
     "AdroitPointCloudEnvConfig",
     "AdroitPointCloudEnvFactory",
-    "RenderingUnavailableError",
     "goal_measures",
     "require_gymnasium_robotics",
 ]
@@ -84,7 +73,7 @@ ADROIT_EXTRA_HINT = "install the adroit extra: pip install 'lerobot_policy_pocke
 
 def require_gymnasium_robotics() -> None:
     """Raise :class:`ImportError` naming the extra to install when gymnasium-robotics is missing (cheap check)."""
-    require_modules("adroit_pointcloud", ("gymnasium_robotics",), ADROIT_EXTRA_HINT)
+    base.require_modules("adroit_pointcloud", ("gymnasium_robotics",), ADROIT_EXTRA_HINT)
 
 
 def goal_measures(task: str, env: Any) -> dict[str, float]:
@@ -105,11 +94,11 @@ def goal_measures(task: str, env: Any) -> dict[str, float]:
     return {"pen_distance": float(distance), "orientation": float(np.dot(pen_axis, target_axis))}
 
 
-class _AdroitSimulation(MujocoSimulation):
+class _AdroitSimulation(base.MujocoSimulation):
     """The gymnasium-robotics env and the render-only model with the task's camera."""
 
     def __init__(self, row: AdroitTask, n_points: int, image_size: int, fast_render: bool) -> None:
-        mujoco = import_mujoco()
+        mujoco = base.import_mujoco()
         try:
             import gymnasium_robotics
         except ImportError as err:
@@ -142,7 +131,7 @@ class _AdroitSimulation(MujocoSimulation):
             if getattr(self.render_model, attr) != getattr(model, attr):
                 raise RuntimeError(f"task {row.name}: the render model differs from the simulator's in {attr}")
         self._render_data = mujoco.MjData(self.render_model)
-        self.camera = MujocoCamera(
+        self.camera = base.MujocoCamera(
             mujoco,
             self.render_model,
             mujoco.mj_name2id(self.render_model, mujoco.mjtObj.mjOBJ_CAMERA, cam.name),
@@ -181,44 +170,36 @@ class _AdroitSimulation(MujocoSimulation):
         return goal_measures(self.row.name, self.env)
 
 
-class AdroitPointCloudEnv(PointCloudSimEnv):
+class AdroitPointCloudEnv(base.PointCloudSimEnv):
     """One Adroit task with DP3 observations (see the module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
     fps = CONTROL_FPS
+    state_names: ClassVar[tuple[str, ...]] = STATE_NAMES
     robot_type = "adroit_hand"
 
     def __init__(
         self,
         task: str = "door",
         *,
-        n_points: int = 512,
-        image_size: int = 128,
         episode_length: int | None = None,
         use_pixels: bool = False,
-        fast_render: bool = True,
-        render_mode: str | None = "rgb_array",
-        scene_stream: SceneStream = EVAL_STREAM,
-        scene_round: int = 0,
         success_rule: str = DEFAULT_SUCCESS_RULE,
+        **common: Any,
     ) -> None:
-        super().__init__()
+        """``episode_length`` None: the task's. ``common``: the arguments every suite's env takes
+        (:class:`~lerobot_pocketdp3.envs.base.PointCloudSimEnv`: ``n_points``, ``image_size``, ``fast_render``,
+        ``render_mode``, ``scene_stream``, ``scene_round``)."""
         self.row = get_task(task)
         self.success_rule = get_success_rule(success_rule)
         require_gymnasium_robotics()
         self.task = self.row.name
         self.task_description = f"adroit-{self.row.name}"
-        self._setup(
-            n_points=n_points,
-            image_size=image_size,
+        super().__init__(
             episode_length=self.row.episode_length if episode_length is None else episode_length,
             use_pixels=use_pixels,
-            fast_render=fast_render,
-            render_mode=render_mode,
-            scene_stream=scene_stream,
-            state_names=STATE_NAMES,
             action_names=[f"a{i}" for i in range(self.row.action_dim)],
-            scene_round=scene_round,
+            **common,
         )
 
     def _make_sim(self) -> _AdroitSimulation:
@@ -265,19 +246,12 @@ class AdroitPointCloudEnv(PointCloudSimEnv):
         return load_dapg_expert(ADROIT_EXPERT_DIR / self.row.expert_file)
 
 
-class AdroitPointCloudEnvFactory(PointCloudEnvFactory):
-    """Picklable factory of one :class:`AdroitPointCloudEnv` (see :class:`.base.PointCloudEnvFactory`)."""
-
-    env_class = AdroitPointCloudEnv
-
-
-GYM_ID = f"{GYM_NAMESPACE}/AdroitPointCloud-v0"
-register_gym_env(GYM_ID, f"{__name__}:AdroitPointCloudEnv")
+GYM_ID, AdroitPointCloudEnvFactory = base.register_suite_env(AdroitPointCloudEnv)
 
 
 @EnvConfig.register_subclass("adroit_pointcloud")
 @dataclass
-class AdroitPointCloudEnvConfig(PointCloudEnvConfig):
+class AdroitPointCloudEnvConfig(base.PointCloudEnvConfig):
     """``--env.type=adroit_pointcloud``: Adroit door / hammer / pen with DP3 point clouds.
 
     Args:
@@ -292,11 +266,9 @@ class AdroitPointCloudEnvConfig(PointCloudEnvConfig):
             (gymnasium-robotics' test at the final step); see ``adroit_tasks.SUCCESS_RULES``.
     """
 
-    env_id: ClassVar[str] = GYM_ID
-    factory: ClassVar[type[PointCloudEnvFactory]] = AdroitPointCloudEnvFactory
+    env_class: ClassVar[type[base.PointCloudSimEnv]] = AdroitPointCloudEnv
     control_mode: ClassVar[str] = "position"  # joint position targets
     robot_type: ClassVar[str] = "adroit_hand"
-    state_dim: ClassVar[int] = STATE_DIM
     suite_name: ClassVar[str] = "Adroit"
 
     task: str = "door"

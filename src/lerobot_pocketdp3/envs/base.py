@@ -37,7 +37,14 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 from lerobot_pocketdp3 import compat
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
 from lerobot_pocketdp3.depth import DepthToPointCloud, PointCloudSettings
-from lerobot_pocketdp3.envs.scenes import SceneStream, next_evaluation_round, scene_seed, simulator_seed
+from lerobot_pocketdp3.envs.scenes import (
+    DEMO_STREAM,
+    EVAL_STREAM,
+    SceneStream,
+    next_evaluation_round,
+    scene_seed,
+    simulator_seed,
+)
 from lerobot_pocketdp3.envs.vector import make_vector_envs
 from lerobot_pocketdp3.pointcloud import CameraIntrinsics, CameraPose, CropBox
 
@@ -50,7 +57,7 @@ __all__ = [
     "PointCloudSimEnv",
     "RenderingUnavailableError",
     "import_mujoco",
-    "register_gym_env",
+    "register_suite_env",
     "rendering_error",
     "require_modules",
 ]
@@ -206,10 +213,6 @@ class MujocoSimulation:
     def intrinsics(self) -> CameraIntrinsics:
         return self.camera.intrinsics
 
-    @property
-    def cam_id(self) -> int:
-        return self.camera.cam_id
-
     def camera_pose(self) -> CameraPose:
         return self.camera.pose(self.render_data)
 
@@ -230,28 +233,40 @@ class PointCloudSimEnv(gym.Env):
     ``pixels`` (H, W, 3) uint8, actions in [-1, 1]^A.
 
     Every reset, seeded or not, draws the simulator's seed from the env's scene stream and round
-    (:func:`lerobot_pocketdp3.envs.scenes.simulator_seed`). A suite sets ``state_names`` and ``action_names``
-    (its dataset features) and ``demo_kwargs`` (the arguments of a demonstration env besides the demo stream).
+    (:func:`lerobot_pocketdp3.envs.scenes.simulator_seed`). A suite sets ``state_names`` (and passes the action's
+    names: the dataset features) and ``demo_kwargs`` (the arguments of a demonstration env besides the demo stream).
     """
 
     metadata = {"render_modes": ["rgb_array"]}
+    state_names: ClassVar[tuple[str, ...]]  # the names of ``agent_pos``'s values (the dataset's state names)
     demo_kwargs: ClassVar[dict[str, Any]] = {}
 
-    def _setup(
+    def __init__(
         self,
         *,
-        n_points: int,
-        image_size: int,
         episode_length: int,
         use_pixels: bool,
-        fast_render: bool,
-        render_mode: str | None,
-        scene_stream: SceneStream,
-        state_names: Sequence[str],
         action_names: Sequence[str],
+        n_points: int = 512,
+        image_size: int = 128,
+        fast_render: bool = True,
+        render_mode: str | None = "rgb_array",
+        scene_stream: SceneStream = EVAL_STREAM,
         scene_round: int = 0,
     ) -> None:
-        """Checks the common arguments and sets the attributes, spaces and episode state every suite's env has."""
+        """Checks the arguments every suite's env takes and sets its attributes, spaces and episode state.
+
+        Args:
+            episode_length: env steps per episode (truncated after).
+            use_pixels: also return ``pixels``, the camera's RGB image.
+            action_names: the names of the action's values.
+            n_points: points per cloud.
+            image_size: the camera's image side in pixels (depth and RGB).
+            fast_render: no multisampling, shadows or reflections (depth is unchanged).
+            render_mode: "rgb_array" or None.
+            scene_stream: "eval" (what LeRobot-built envs use) or "demo" (demonstration collection).
+            scene_round: the evaluation round (:mod:`lerobot_pocketdp3.envs.scenes`).
+        """
         scene_seed(0, scene_stream, scene_round)  # validates the stream name and the round
         for name, value in (("n_points", n_points), ("image_size", image_size)):
             if value <= 0:
@@ -269,7 +284,6 @@ class PointCloudSimEnv(gym.Env):
         self.render_mode = render_mode
         self.scene_stream = scene_stream
         self.scene_round = int(scene_round)
-        self.state_names = tuple(state_names)
         self.action_names = tuple(action_names)
         self.action_dim = len(self.action_names)
         obs = {
@@ -292,8 +306,6 @@ class PointCloudSimEnv(gym.Env):
         cls, task: str, *, n_points: int, image_size: int, episode_length: int, use_pixels: bool
     ) -> PointCloudSimEnv:
         """The env of a demonstration collection: the demo scene stream, whole episodes."""
-        from lerobot_pocketdp3.envs.scenes import DEMO_STREAM
-
         return cls(
             task,
             n_points=n_points,
@@ -400,18 +412,12 @@ class PointCloudSimEnv(gym.Env):
             self._sim = None
 
 
-def register_gym_env(env_id: str, entry_point: str) -> None:
-    """Registers ``env_id`` (``lerobot_pocketdp3/<Name>-v0``) with Gymnasium, once; ``gym.make(env_id, task=...)``
-    builds the suite's env."""
-    if env_id not in gym.registry:
-        gym.register(id=env_id, entry_point=entry_point, disable_env_checker=True)
-
-
 @dataclass(frozen=True)
 class PointCloudEnvFactory:
-    """Picklable env factory for gymnasium vector envs: one suite env of ``task``, frozen after its episode ends
-    where LeRobot has the wrapper for it (:func:`lerobot_pocketdp3.compat.freeze_after_episode_end`), so a finished
-    sub-env stops simulating and rendering while lerobot-eval waits for the others in its batch."""
+    """Picklable env factory for gymnasium vector envs: one ``env_class`` env of ``task``, frozen after its episode
+    ends where LeRobot has the wrapper for it (:func:`lerobot_pocketdp3.compat.freeze_after_episode_end`), so a
+    finished sub-env stops simulating and rendering while lerobot-eval waits for the others in its batch. A suite's
+    factory class comes from :func:`register_suite_env`."""
 
     env_class: ClassVar[type[PointCloudSimEnv]]
     task: str
@@ -421,6 +427,31 @@ class PointCloudEnvFactory:
     def __call__(self) -> gym.Env:
         env: gym.Env = self.env_class(self.task, **dict(self.kwargs))
         return compat.freeze_after_episode_end(env) if self.freeze_after_episode_end else env
+
+
+_SUITE_ENVS: dict[type[PointCloudSimEnv], tuple[str, type[PointCloudEnvFactory]]] = {}
+
+
+def register_suite_env(env_class: type[PointCloudSimEnv]) -> tuple[str, type[PointCloudEnvFactory]]:
+    """Registers ``lerobot_pocketdp3/<Name>-v0`` for ``env_class`` (``<Name>Env``) with Gymnasium, once
+    (``gym.make(env_id, task=...)`` builds the suite's env), and returns that id and the suite's factory class,
+    ``<Name>EnvFactory``, which the suite's module binds under that name (so it pickles)."""
+    if env_class not in _SUITE_ENVS:
+        env_id = f"{GYM_NAMESPACE}/{env_class.__name__.removesuffix('Env')}-v0"
+        if env_id not in gym.registry:
+            entry_point = f"{env_class.__module__}:{env_class.__name__}"
+            gym.register(id=env_id, entry_point=entry_point, disable_env_checker=True)
+        factory = type(
+            f"{env_class.__name__}Factory",
+            (PointCloudEnvFactory,),
+            {
+                "env_class": env_class,
+                "__module__": env_class.__module__,
+                "__doc__": f"Picklable factory of one :class:`{env_class.__name__}` (:class:`PointCloudEnvFactory`).",
+            },
+        )
+        _SUITE_ENVS[env_class] = (env_id, factory)
+    return _SUITE_ENVS[env_class]
 
 
 def _default_features_map() -> dict[str, str]:
@@ -438,11 +469,9 @@ class PointCloudEnvConfig(EnvConfig):
     (``pointcloud``, ``agent_pos``, ``pixels`` with ``use_pixels``) and the action.
     """
 
-    env_id: ClassVar[str]  # the registered Gymnasium id
-    factory: ClassVar[type[PointCloudEnvFactory]]
+    env_class: ClassVar[type[PointCloudSimEnv]]  # the suite's env (registered by :func:`register_suite_env`)
     control_mode: ClassVar[str]  # what an action commands, in LeRobot 0.7's terms: "delta" or "position"
     robot_type: ClassVar[str]
-    state_dim: ClassVar[int]
     suite_name: ClassVar[str]  # how errors name the suite's tasks
 
     episode_length: int = 0
@@ -464,7 +493,7 @@ class PointCloudEnvConfig(EnvConfig):
         self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim(),))
         # FeatureType has no point-cloud member; LeRobot's dataset code also types it STATE.
         self.features["pointcloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 3))
-        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(self.state_dim,))
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(len(self.env_class.state_names),))
         if self.use_pixels:
             self.features["pixels"] = PolicyFeature(
                 type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
@@ -518,7 +547,11 @@ class PointCloudEnvConfig(EnvConfig):
 
     @property
     def gym_id(self) -> str:
-        return self.env_id
+        return register_suite_env(self.env_class)[0]
+
+    @property
+    def factory(self) -> type[PointCloudEnvFactory]:
+        return register_suite_env(self.env_class)[1]
 
     def vector_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """{task name: {0: VectorEnv of n_envs copies}}; async envs start their workers by forkserver."""

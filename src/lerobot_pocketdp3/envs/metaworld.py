@@ -3,7 +3,8 @@
 Observation dict (one env; a vector env adds a leading batch axis):
 
 * ``pointcloud``: (N, 3) float32 world-frame points, N = ``n_points`` (512), from the task's depth
-  camera through :mod:`lerobot_pocketdp3.pointcloud` (crop box and camera from the task table);
+  camera through the one depth -> points converter (:class:`lerobot_pocketdp3.depth.DepthToPointCloud`; crop box and
+  camera from the task table);
 * ``agent_pos``: (9,) float32, DP3's state: the ``endEffector``, ``rightEndEffector`` and
   ``leftEndEffector`` site positions;
 * ``pixels``: (H, W, 3) uint8 RGB from the same camera (128 x 128), present when ``use_pixels``;
@@ -18,9 +19,8 @@ default, terminated at the first successful step; ``info["is_success"]`` is that
 scenes, the collector draws demonstration scenes, and the two never meet.
 
 The simulator and its renderer are built on the first ``reset()``, so the env object is cheap to
-create and pickles into LeRobot's async (forkserver) vector envs. Headless machines render through EGL: set
-``MUJOCO_GL=egl`` before the process starts (the Makefile and the tests do; Mesa's llvmpipe on a machine without a
-GPU). Where no GL backend works, the first ``reset()`` raises :class:`RenderingUnavailableError` saying what to set.
+create and pickles into LeRobot's async (forkserver) vector envs. Rendering, its errors, the scene streams and the
+LeRobot config body are :mod:`lerobot_pocketdp3.envs.base`'s, shared with Adroit.
 
 With LeRobot: ``--env.type=metaworld_pointcloud --env.task=assembly-v3`` in lerobot-train and
 lerobot-eval (the plugin package imports :mod:`lerobot_pocketdp3.envs`, which registers the type).
@@ -39,20 +39,8 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.processor import ObservationProcessorStep
 
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
-from lerobot_pocketdp3.envs.base import (
-    GYM_NAMESPACE,
-    MujocoCamera,
-    MujocoSimulation,
-    PointCloudEnvConfig,
-    PointCloudEnvFactory,
-    PointCloudSimEnv,
-    RenderingUnavailableError,
-    import_mujoco,
-    register_gym_env,
-    require_modules,
-)
+from lerobot_pocketdp3.envs import base
 from lerobot_pocketdp3.envs.metaworld_tasks import MetaWorldTask, get_task
-from lerobot_pocketdp3.envs.scenes import EVAL_STREAM, SceneStream
 from lerobot_pocketdp3.pointcloud import CameraIntrinsics
 
 __all__ = [
@@ -67,7 +55,6 @@ __all__ = [
     "MetaWorldPointCloudEnv",
     "MetaWorldPointCloudEnvConfig",
     "MetaWorldPointCloudEnvFactory",
-    "RenderingUnavailableError",
     "require_metaworld",
 ]
 
@@ -86,14 +73,14 @@ SIM_EXTRA_HINT = "pip install 'lerobot_policy_pocketdp3[metaworld]'"
 
 def require_metaworld() -> None:
     """Raise ImportError naming the extra to install when MetaWorld or MuJoCo is missing (cheap check)."""
-    require_modules(
+    base.require_modules(
         "MetaWorld",
         ("mujoco", "metaworld"),
         f"{SIM_EXTRA_HINT} (MetaWorld 3.0.0 with mujoco 3.3.0; the policy and the real-robot path work without it)",
     )
 
 
-class _Simulation(MujocoSimulation):
+class _Simulation(base.MujocoSimulation):
     """The MetaWorld env, its task camera (and a second renderer at a depth camera's resolution); built lazily."""
 
     def __init__(
@@ -106,7 +93,7 @@ class _Simulation(MujocoSimulation):
         depth_size: tuple[int, int] | None = None,
     ) -> None:
         require_metaworld()
-        mujoco = import_mujoco()
+        mujoco = base.import_mujoco()
         import metaworld.policies
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
@@ -134,7 +121,7 @@ class _Simulation(MujocoSimulation):
             quat = np.empty(4)
             mujoco.mju_mulQuat(quat, model.cam_quat[cam_id].copy(), np.array([0.0, 0.0, 0.0, 1.0]))
             model.cam_quat[cam_id] = quat
-        self.camera = MujocoCamera(
+        self.camera = base.MujocoCamera(
             mujoco,
             model,
             cam_id,
@@ -150,12 +137,12 @@ class _Simulation(MujocoSimulation):
         if depth_size is not None:  # a second renderer at a real depth camera's resolution
             height, width = depth_size
             self.depth_intrinsics = CameraIntrinsics.from_fovy(self.camera.fovy, width=width, height=height)
-            self.depth_renderer = MujocoCamera.make_renderer(model, height, width)
+            self.depth_renderer = base.MujocoCamera.make_renderer(model, height, width)
             self.depth_renderer.enable_depth_rendering()
 
     def render_depth(self) -> np.ndarray:
         """Metric depth (depth_height, depth_width) float32 metres from the depth-sized renderer."""
-        self.depth_renderer.update_scene(self.env.data, camera=self.cam_id)
+        self.depth_renderer.update_scene(self.env.data, camera=self.camera.cam_id)
         return self.depth_renderer.render().copy()
 
     def agent_pos(self) -> np.ndarray:
@@ -168,44 +155,34 @@ class _Simulation(MujocoSimulation):
         super().close()
 
 
-class MetaWorldPointCloudEnv(PointCloudSimEnv):
+class MetaWorldPointCloudEnv(base.PointCloudSimEnv):
     """One MetaWorld v3 task with DP3 observations (see the module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
     demo_kwargs: ClassVar[dict[str, Any]] = {"terminate_on_success": False}
+    state_names: ClassVar[tuple[str, ...]] = STATE_NAMES
 
     def __init__(
         self,
         task: str = "assembly-v3",
         *,
-        n_points: int = 512,
-        image_size: int = 128,
         episode_length: int = 200,
         use_pixels: bool = True,
         terminate_on_success: bool = True,
-        fast_render: bool = True,
-        render_mode: str | None = "rgb_array",
-        scene_stream: SceneStream = EVAL_STREAM,
-        scene_round: int = 0,
         use_depth: bool = False,
         depth_height: int = 480,
         depth_width: int = 640,
+        **common: Any,
     ) -> None:
-        super().__init__()
+        """``common``: the arguments every suite's env takes (:class:`~lerobot_pocketdp3.envs.base.PointCloudSimEnv`:
+        ``n_points``, ``image_size``, ``fast_render``, ``render_mode``, ``scene_stream``, ``scene_round``)."""
         self.row = get_task(task)
-        self.task = self.row.name
-        self.task_description = self.row.name
-        self._setup(
-            n_points=n_points,
-            image_size=image_size,
+        self.task = self.task_description = self.row.name
+        super().__init__(
             episode_length=episode_length,
             use_pixels=use_pixels,
-            fast_render=fast_render,
-            render_mode=render_mode,
-            scene_stream=scene_stream,
-            state_names=STATE_NAMES,
             action_names=ACTION_NAMES,
-            scene_round=scene_round,
+            **common,
         )
         self.terminate_on_success = terminate_on_success
         self.use_depth = use_depth
@@ -305,19 +282,12 @@ class DepthObservationStep(ObservationProcessorStep):
         return {**features, PipelineFeatureType.OBSERVATION: obs}
 
 
-class MetaWorldPointCloudEnvFactory(PointCloudEnvFactory):
-    """Picklable factory of one :class:`MetaWorldPointCloudEnv` (see :class:`.base.PointCloudEnvFactory`)."""
-
-    env_class = MetaWorldPointCloudEnv
-
-
-GYM_ID = f"{GYM_NAMESPACE}/MetaWorldPointCloud-v0"
-register_gym_env(GYM_ID, f"{__name__}:MetaWorldPointCloudEnv")
+GYM_ID, MetaWorldPointCloudEnvFactory = base.register_suite_env(MetaWorldPointCloudEnv)
 
 
 @EnvConfig.register_subclass("metaworld_pointcloud")
 @dataclass
-class MetaWorldPointCloudEnvConfig(PointCloudEnvConfig):
+class MetaWorldPointCloudEnvConfig(base.PointCloudEnvConfig):
     """``--env.type=metaworld_pointcloud``: MetaWorld v3 with DP3 point clouds.
 
     ``task`` is one task name or, on LeRobot 0.6, a comma-separated list (one vector env per task). With
@@ -326,11 +296,9 @@ class MetaWorldPointCloudEnvConfig(PointCloudEnvConfig):
     ``depth_n_points``), which LeRobot 0.7 checks before it evaluates.
     """
 
-    env_id: ClassVar[str] = GYM_ID
-    factory: ClassVar[type[PointCloudEnvFactory]] = MetaWorldPointCloudEnvFactory
+    env_class: ClassVar[type[base.PointCloudSimEnv]] = MetaWorldPointCloudEnv
     control_mode: ClassVar[str] = "delta"  # end-effector displacement and gripper
     robot_type: ClassVar[str] = "sawyer"
-    state_dim: ClassVar[int] = STATE_DIM
     suite_name: ClassVar[str] = "MetaWorld v3"
 
     task: str = "assembly-v3"
