@@ -27,7 +27,9 @@ model changes (body, geom and site placement) are copied into that render-only m
 
 The simulator and renderer are built on the first ``reset()``, so the env object is cheap and pickles into
 LeRobot's async (forkserver) vector envs. Rendering, its errors, the scene streams and the LeRobot config body are
-:mod:`lerobot_pocketdp3.envs.base`'s, shared with MetaWorld. With LeRobot: ``--env.type=adroit_pointcloud --env.task=door``.
+:mod:`lerobot_pocketdp3.envs.base`'s, shared with MetaWorld.
+
+With LeRobot: ``--env.type=adroit_pointcloud --env.task=door``.
 """
 
 from __future__ import annotations
