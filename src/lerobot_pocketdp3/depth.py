@@ -500,25 +500,11 @@ class DepthToPointCloud:
 
 
 def PointCloudPipeline(  # noqa: N802 - the former class's name, for the benchmarks that time its stages
-    intrinsics: CameraIntrinsics,
-    pose: CameraPose,
-    box: CropBox,
-    n_points: int = 512,
-    min_points: int = DEFAULT_MIN_POINTS,
-    fps_tree_height: int = 7,
-    fps_search_height: int | None = None,
+    intrinsics: CameraIntrinsics, pose: CameraPose, box: CropBox, **values: Any
 ) -> DepthToPointCloud:
-    """A :class:`DepthToPointCloud` of metric depth from a fixed camera, every pixel, no thinning."""
-    settings = PointCloudSettings(
-        box=box,
-        intrinsics=intrinsics,
-        pose=pose,
-        n_points=n_points,
-        min_points=min_points,
-        fps_tree_height=fps_tree_height,
-        fps_search_height=fps_search_height,
-    )
-    return DepthToPointCloud(settings)
+    """A :class:`DepthToPointCloud` of metric depth from a fixed camera: every pixel, no thinning; ``values`` are
+    further :class:`PointCloudSettings` (``n_points``, ``min_points``, ``fps_tree_height``, ``fps_search_height``)."""
+    return DepthToPointCloud(PointCloudSettings(box=box, intrinsics=intrinsics, pose=pose, **values))
 
 
 def _calibrated_layout(shape: tuple[int, ...], lead: tuple[int, ...], name: str) -> tuple[tuple[int, ...], int, int]:
