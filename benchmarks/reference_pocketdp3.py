@@ -3,7 +3,7 @@
 Written for this project from the structure of the official code (jhz1192/PocketDP3:
 ``pocket_diffusion_policy_3d/model/diffusion/diffusion_mixer.py`` and ``policy/pocket_dp3.py``) and of
 DP3's point encoder (``diffusion_policy_3d/model/vision/pointnet_extractor.py``); no line is taken from
-them. It is the baseline the benchmarks compare against, and ``tests/test_reference.py`` checks that it
+them. It is the baseline the benchmarks compare against, and ``tests/network/test_reference.py`` checks that it
 computes the same function as ``lerobot_pocketdp3`` for the same weights.
 
 Module layout (the official one, not ours)::

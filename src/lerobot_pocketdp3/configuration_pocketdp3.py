@@ -109,8 +109,8 @@ class PocketDP3Config(PreTrainedConfig):
         optimizer_eps: AdamW epsilon.
         optimizer_weight_decay: AdamW weight decay (1e-8 on Adroit and MetaWorld, 1e-6 on RoboTwin).
         optimizer_fused: Run AdamW as torch's fused kernel (one kernel over all parameters instead of a loop over the
-            parameter tensors): the same update to float rounding (tests/test_speed.py), in less time per step
-            (docs/benchmarks.md). lerobot-train's stock AdamW gets it through the parameter group that
+            parameter tensors): the same update to float rounding (tests/benchmarks/test_speed.py), in less time per
+            step (docs/benchmarks.md). lerobot-train's stock AdamW gets it through the parameter group that
             `get_optim_params` returns. False: torch's default.
         scheduler_name: diffusers learning-rate schedule name.
         scheduler_warmup_steps: Learning-rate warm-up steps.

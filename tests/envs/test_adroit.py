@@ -1,5 +1,5 @@
 """The Adroit point-cloud env: task table, observations per task, door placement, errors, LeRobot config (the
-contract it shares with MetaWorld is tests/test_sim_envs.py)."""
+contract it shares with MetaWorld is tests/envs/test_sim_envs.py)."""
 
 from __future__ import annotations
 

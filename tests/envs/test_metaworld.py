@@ -1,5 +1,5 @@
 """The MetaWorld point-cloud env: task table, its own observations and seeding, LeRobot integration (the contract
-it shares with Adroit is tests/test_sim_envs.py)."""
+it shares with Adroit is tests/envs/test_sim_envs.py)."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def test_unknown_task_lists_close_matches():
 
 def test_state_is_the_gripper_sites_and_a_wrong_action_names_the_collector(env):
     """MetaWorld's own: the state is the three gripper sites, episodes last 200 steps, and a wrong action size
-    says where a fitting dataset comes from (the shared observation contract is tests/test_sim_envs.py)."""
+    says where a fitting dataset comes from (the shared observation contract is tests/envs/test_sim_envs.py)."""
     obs, _ = env.reset(seed=0)
     assert np.linalg.norm(obs["agent_pos"][3:6] - obs["agent_pos"][6:9]) < 0.15  # the two fingers
     np.testing.assert_array_equal(

@@ -16,7 +16,7 @@ noisy action chunk (B, H, A), diffusion timestep (B,), observation condition (B,
 
 Parameter counts with Adroit shapes (state 24, action 26, horizon 16, 2 observation steps), encoder included:
 mixer base 1,735,514 (paper 1.73M), mlp 1,731,194 (paper 1.73M), unet 1,852,442 (paper 1.85M); pinned in
-``tests/test_denoisers.py``.
+``tests/network/test_ablations.py``.
 """
 
 from __future__ import annotations

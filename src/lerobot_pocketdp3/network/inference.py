@@ -120,7 +120,7 @@ class ChunkSampler:
 
         Compiled: through torch.compile (Inductor), compiled on its first call for each input shape, dtype and
         device, then one fused program per call; the same inputs give the eager values to float rounding
-        (tests/test_compile_backend.py). Inductor's C++ wrapper (``cpp_wrapper``) launches the program's kernels and
+        (tests/network/test_inference.py). Inductor's C++ wrapper (``cpp_wrapper``) launches the program's kernels and
         matrix calls from C++ instead of a generated Python function, which costs less per call at the same compile
         time. The weights are inputs of the program, not constants, so an optimizer step or `load_state_dict` is
         seen by the next call (Inductor's weight freezing, which would make them constants, is not used).

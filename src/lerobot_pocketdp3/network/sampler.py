@@ -36,11 +36,11 @@ class DDIMStep:
 
     ``variant="textbook"`` is the installed diffusers' step: the coefficients are computed once, by the same float32
     tensor operations as diffusers, and the step then runs the same tensor operations in the same order, so the
-    result is the tensor diffusers returns (tests/test_speed.py checks it). ``variant="legacy"`` is diffusers
+    result is the tensor diffusers returns (tests/benchmarks/test_speed.py checks it). ``variant="legacy"`` is diffusers
     0.11.1's step, the one DP3 and the official PocketDP3 code ran: the clean-sample estimate ``x0`` is the same,
     but with prediction_type "sample" the noise direction is the prediction itself instead of the noise it
     implies, ``sqrt(a_prev) * clip(pred) + sqrt(1 - a_prev) * pred``, and the clip range is 1
-    (tests/test_ddim_variants.py pins it against a transcription of that step). `pred` and `sample` are (B, H, A).
+    (tests/network/test_sampler.py pins it against a transcription of that step). `pred` and `sample` are (B, H, A).
     """
 
     def __init__(self, scheduler: DDIMScheduler, timestep: int, num_inference_steps: int, variant: str = "textbook"):
