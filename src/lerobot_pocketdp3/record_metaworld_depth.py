@@ -135,15 +135,8 @@ def record(
 
     start = time.perf_counter()
     with StagedDataset(root, overwrite=overwrite) as staged:
-        env = MetaWorldPointCloudEnv(
-            task,
-            episode_length=max_steps,
-            use_pixels=False,
-            terminate_on_success=False,
-            scene_stream=DEMO_STREAM,
-            use_depth=True,
-            depth_height=height,
-            depth_width=width,
+        env = MetaWorldPointCloudEnv.for_demonstrations(
+            task, episode_length=max_steps, use_pixels=False, use_depth=True, depth_height=height, depth_width=width
         )
         with contextlib.closing(env):
             dataset = staged.create(

@@ -302,19 +302,10 @@ class PointCloudSimEnv(gym.Env):
         self._needs_reset = True
 
     @classmethod
-    def for_demonstrations(
-        cls, task: str, *, n_points: int, image_size: int, episode_length: int, use_pixels: bool
-    ) -> PointCloudSimEnv:
-        """The env of a demonstration collection: the demo scene stream, whole episodes."""
-        return cls(
-            task,
-            n_points=n_points,
-            image_size=image_size,
-            episode_length=episode_length,
-            use_pixels=use_pixels,
-            scene_stream=DEMO_STREAM,
-            **cls.demo_kwargs,
-        )
+    def for_demonstrations(cls, task: str, **kwargs: Any) -> PointCloudSimEnv:
+        """The env of a demonstration collection: the demo scene stream, whole episodes; ``kwargs`` are the env's
+        own arguments (``n_points``, ``episode_length``, ``use_pixels``, a suite's)."""
+        return cls(task, scene_stream=DEMO_STREAM, **{**cls.demo_kwargs, **kwargs})
 
     # -- what a suite supplies -----------------------------------------------------------------------
     def _make_sim(self) -> MujocoSimulation:
