@@ -55,7 +55,12 @@ def synthetic_scene():
     The camera is 1 m above the table looking straight down (fovy 45 deg); the crop box is the MetaWorld
     workspace box of NOTES.md, so the table top (z = 0) is cropped away and the boxes' points survive.
     """
-    from lerobot_pocketdp3.pointcloud import CameraIntrinsics, CameraPose, CropBox, PointCloudPipeline
+    from lerobot_pocketdp3.pointcloud import CameraIntrinsics, CameraPose, CropBox
+
+    try:
+        from lerobot_pocketdp3.depth import PointCloudPipeline
+    except ImportError:  # a baseline revision before the one converter (speed.py runs this at both revisions)
+        from lerobot_pocketdp3.pointcloud import PointCloudPipeline
 
     h, w = 128, 128
     intr = CameraIntrinsics.from_fovy(45.0, w, h)

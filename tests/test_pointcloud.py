@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 
 from fixtures.depth_scene import BOX, calibration, depth_raw
-from lerobot_pocketdp3.depth import DepthToPointCloud, box_from_values
+from lerobot_pocketdp3.depth import DepthToPointCloud, PointCloudPipeline, box_from_values
 from lerobot_pocketdp3.pointcloud import (
     CameraIntrinsics,
     CameraPose,
     CropBox,
-    PointCloudPipeline,
     crop_to_box,
     depth_to_camera_points,
     depth_to_world_points,

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from lerobot_pocketdp3.camera import CameraCalibration
-from lerobot_pocketdp3.depth import DepthToPointCloud, PointCloudSettings, box_from_values
-from lerobot_pocketdp3.pointcloud import CameraIntrinsics, CameraPose, PointCloudPipeline
+from lerobot_pocketdp3.depth import DepthToPointCloud, PointCloudPipeline, PointCloudSettings, box_from_values
+from lerobot_pocketdp3.pointcloud import CameraIntrinsics, CameraPose
 from lerobot_pocketdp3.processor_pocketdp3 import DepthToPointCloudStep
 
 FIXTURES = Path(__file__).parent / "fixtures" / "points"

@@ -517,11 +517,3 @@ def thin_points(points: NDArray, max_points: int) -> NDArray:
         return points
     idx = (np.arange(max_points, dtype=np.int64) * k) // max_points
     return points[idx]
-
-
-def __getattr__(name: str):
-    if name == "PointCloudPipeline":  # moved: the converter of lerobot_pocketdp3.depth runs the stages
-        from lerobot_pocketdp3.depth import PointCloudPipeline
-
-        return PointCloudPipeline
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -16,14 +16,15 @@ from fixtures.speed_today import (
     FIXTURE,
     SAMPLE_CASES,
     depth_scene,
+    fixture_name,
     loss_and_grads,
     policy_with_recipe_weights,
     sketch,
     sketch_positions,
 )
+from lerobot_pocketdp3.depth import PointCloudPipeline
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 from lerobot_pocketdp3.network.sampler import ddim_steps, make_noise_scheduler
-from lerobot_pocketdp3.pointcloud import PointCloudPipeline
 
 SAVED = dict(np.load(FIXTURE))
 
@@ -56,7 +57,7 @@ def _assert_grads_match(grads: dict[str, torch.Tensor], saved: dict[str, np.ndar
 @pytest.mark.parametrize("variant", ["tiny", "base"])
 def test_state_dict_keys_and_shapes_are_todays(variant):
     state = PocketDP3Policy(make_config(variant=variant)).state_dict()
-    assert list(state) == SAVED[f"keys/{variant}"].tolist()
+    assert [fixture_name(k) for k in state] == SAVED[f"keys/{variant}"].tolist()
     assert [",".join(map(str, v.shape)) for v in state.values()] == SAVED[f"shapes/{variant}"].tolist()
 
 
