@@ -49,8 +49,9 @@ from benchmarks._common import (  # noqa: E402
 # --------------------------------------------------------------------------------------------------
 
 
-def synthetic_scene():
-    """A PointCloudPipeline and a (128, 128) metric depth frame of a table with three boxes, seen from above.
+def synthetic_scene(**settings):
+    """A PointCloudPipeline and a (128, 128) metric depth frame of a table with three boxes, seen from above;
+    ``settings`` are further pipeline settings (``fps_search_height``).
 
     The camera is 1 m above the table looking straight down (fovy 45 deg); the crop box is the MetaWorld
     workspace box of NOTES.md, so the table top (z = 0) is cropped away and the boxes' points survive.
@@ -67,7 +68,7 @@ def synthetic_scene():
     cam_z = 1.0
     pose = CameraPose(position=(0.0, 0.6, cam_z), rotation=((1, 0, 0), (0, 1, 0), (0, 0, 1)))
     box = CropBox(low=(-0.55, 0.25, 0.005), high=(0.55, 0.95, 0.7))
-    pipe = PointCloudPipeline(intr, pose, box, n_points=512)
+    pipe = PointCloudPipeline(intr, pose, box, n_points=512, **settings)
     # World (x, y) of each pixel's ray on the table plane; boxes raise the surface.
     v, u = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     x = (u - intr.cx) / intr.fx * cam_z

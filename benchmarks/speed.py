@@ -182,7 +182,6 @@ class LatencyImpl:
         via_select: bool = False,
         amp: bool = False,
     ):
-        from dataclasses import replace
 
         from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
 
@@ -192,9 +191,8 @@ class LatencyImpl:
         if compiled:
             self.policy.config.inference_backend = "compile"
         self.policy.eval()
-        self.pipe, self.depth = synthetic_scene()
-        if fps_search_height is not None:
-            self.pipe = replace(self.pipe, fps_search_height=fps_search_height)
+        settings = {} if fps_search_height is None else {"fps_search_height": fps_search_height}
+        self.pipe, self.depth = synthetic_scene(**settings)
         self.amp, self.via_select = amp, via_select
         self.pre, self.post = make_pocketdp3_pre_post_processors(
             self.policy.config, dataset_stats=metaworld_like_stats()
