@@ -36,6 +36,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from benchmarks._common import base_parser, machine_info, md_table, write_results
@@ -131,7 +132,9 @@ def train(
     eval_freq: int,
     eval_episodes: int,
     device: str = "cpu",
+    extra: Sequence[str] = (),
 ) -> None:
+    """lerobot-train of ``policy``; ``extra`` flags go last (they override the policy's own)."""
     # every policy in the precision the hardware runs natively (bf16 autocast or fp32), in the installed LeRobot's flags
     cmd = [
         str(BIN / "lerobot-train"),
@@ -149,6 +152,7 @@ def train(
         f"--seed={seed}",
         f"--output_dir={out}",
         *tracker_flags(),
+        *extra,
     ]
     if eval_freq:
         pixels = str(policy.startswith("diffusion")).lower()

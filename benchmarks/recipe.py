@@ -1,0 +1,217 @@
+"""The CPU recipe search: which training settings learn most at a fixed budget of training samples per run.
+
+Every run trains PocketDP3 with the stock ``lerobot-train`` for ``budget // batch`` optimizer steps (the same number
+of training samples for every setting), evaluates ``--evaluations`` times during training on fresh evaluation-stream
+scenes (each evaluation its own round, none a demo's), and scores the run by its SR5 over those evaluations and the
+success of its final weights (the last evaluation). A setting is a named set of ``--policy.*`` flags and a batch size
+(:data:`SETTINGS`); ``paper`` is the config's defaults (the paper's) at the same budget. The paper's defaults in
+``PocketDP3Config`` are never changed here: a setting is only flags on the command line.
+
+The search runs in two phases over the tasks (default Adroit door, MetaWorld assembly-v3 and push-v3):
+
+* ``--phase screen``: every setting with seed 0;
+* ``--phase confirm``: the two settings with the best mean final success over the tasks in the screen, with seeds
+  1 and 2 (the screen's seed 0 counts as the third).
+
+It is resumable: each finished run writes ``record.json`` last, a run without one is trained again from the start,
+and ``--report-only`` tables what exists. The report names every setting, how many of the planned runs are done and
+which are missing. Results: ``benchmarks/results/recipe_<variant>_<tag>.md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from benchmarks._common import base_parser, machine_info, md_table, write_results
+from benchmarks.success import ROOT, collect, train
+
+DEFAULT_TASKS = ("adroit-door", "assembly-v3", "push-v3")
+CONFIRM_SEEDS = (1, 2)
+
+
+@dataclass(frozen=True)
+class Setting:
+    """A named training recipe: a batch size and ``--policy.*`` flags on top of the config's defaults."""
+
+    name: str
+    batch_size: int
+    flags: tuple[str, ...]
+    about: str
+
+    def steps(self, budget_samples: int) -> int:
+        """Optimizer steps of a run of ``budget_samples`` training samples (at least one)."""
+        return max(budget_samples // self.batch_size, 1)
+
+
+SETTINGS: dict[str, Setting] = {
+    s.name: s
+    for s in (
+        Setting("paper", 128, (), "the config's defaults: lr 1e-4, cosine, 500 warm-up steps, EMA power 0.75"),
+        Setting("lr3e-4", 128, ("--policy.optimizer_lr=3e-4", "--policy.scheduler_warmup_steps=100"), "lr 3e-4"),
+        Setting("lr1e-3", 128, ("--policy.optimizer_lr=1e-3", "--policy.scheduler_warmup_steps=100"), "lr 1e-3"),
+        Setting(
+            "lr1e-3-bs64", 64, ("--policy.optimizer_lr=1e-3", "--policy.scheduler_warmup_steps=100"), "twice the steps"
+        ),
+        Setting(
+            "lr2e-3-bs256", 256, ("--policy.optimizer_lr=2e-3", "--policy.scheduler_warmup_steps=50"), "half the steps"
+        ),
+        Setting(
+            "lr1e-3-fast-ema",
+            128,
+            ("--policy.optimizer_lr=1e-3", "--policy.scheduler_warmup_steps=100", "--policy.ema_power=0.5"),
+            "an EMA that forgets faster (power 0.5: decay 0.97 at step 1000, against 0.994)",
+        ),
+        Setting(
+            "lr1e-3-no-ema",
+            128,
+            ("--policy.optimizer_lr=1e-3", "--policy.scheduler_warmup_steps=100", "--policy.use_ema=false"),
+            "the raw weights",
+        ),
+    )
+}
+
+
+def run_dir(work: Path, variant: str, task: str, setting: Setting, seed: int, budget: int) -> Path:
+    return work / "runs" / variant / task / f"{setting.name}_samples{budget}_seed{seed}"
+
+
+def plan(phase: str, settings: list[Setting], records: dict[tuple[str, str, int], dict], tasks: list[str]):
+    """The (setting, seed) pairs of a phase. ``confirm`` needs the whole screen (seed 0 of every setting and task)."""
+    if phase == "screen":
+        return [(s, 0) for s in settings]
+    missing = [(s.name, t) for s in settings for t in tasks if (s.name, t, 0) not in records]
+    if missing:
+        raise SystemExit(f"--phase confirm needs the finished screen; missing (setting, task): {missing}")
+    best = sorted(settings, key=lambda s: -statistics.mean(records[(s.name, t, 0)]["final"] for t in tasks))[:2]
+    return [(s, seed) for s in best for seed in CONFIRM_SEEDS]
+
+
+def load_records(work: Path, variant: str, tasks: list[str], budget: int) -> dict[tuple[str, str, int], dict]:
+    """Every finished run's record, keyed by (setting, task, seed)."""
+    out = {}
+    for task in tasks:
+        for setting in SETTINGS.values():
+            for seed in (0, *CONFIRM_SEEDS):
+                path = run_dir(work, variant, task, setting, seed, budget) / "record.json"
+                if path.exists():
+                    out[(setting.name, task, seed)] = json.loads(path.read_text())
+    return out
+
+
+def run_one(
+    work: Path, variant: str, task: str, setting: Setting, seed: int, budget: int, evaluations: int, episodes: int
+) -> dict:
+    """Train one run (again from the start if an earlier one stopped) and write its record last."""
+    from lerobot_pocketdp3.metrics import parse_train_log, sr5_or_none
+
+    run = run_dir(work, variant, task, setting, seed, budget)
+    shutil.rmtree(run, ignore_errors=True)
+    data = collect(task, work, images=False)
+    steps = setting.steps(budget)
+    eval_freq = max(steps // evaluations, 1)
+    t0 = time.time()
+    train(
+        variant,
+        task,
+        data,
+        steps,
+        seed,
+        setting.batch_size,
+        run / "train",
+        run / "train.log",
+        eval_freq,
+        episodes,
+        extra=setting.flags,
+    )
+    points = parse_train_log(run / "train.log")
+    if not points:
+        raise RuntimeError(f"{run / 'train.log'} holds no evaluation")
+    record = {
+        "setting": setting.name,
+        "flags": list(setting.flags),
+        "batch_size": setting.batch_size,
+        "task": task,
+        "seed": seed,
+        "variant": variant,
+        "steps": steps,
+        "samples": steps * setting.batch_size,
+        "evaluations": [{"step": p.step, "success": p.success, "n_episodes": p.n_episodes} for p in points],
+        "sr5": sr5_or_none(points),
+        "final": points[-1].success,
+        "final_step": points[-1].step,
+        "minutes": (time.time() - t0) / 60,
+    }
+    (run / "record.json").write_text(json.dumps(record, indent=1))
+    return record
+
+
+def _cell(record: dict) -> str:
+    """``final (SR5)`` of one run, in percent."""
+    sr5 = "-" if record["sr5"] is None else f"{record['sr5']:.0f}"
+    return f"{record['final']:.0f} ({sr5})"
+
+
+def report(records: dict[tuple[str, str, int], dict], tasks: list[str], planned: int) -> tuple[str, dict]:
+    """The markdown table (one row per setting: per task final / SR5 per seed, their means) and its data."""
+    rows = []
+    for setting in SETTINGS.values():
+        cells, finals = [], []
+        for task in tasks:
+            runs = [records[k] for k in sorted(records) if k[0] == setting.name and k[1] == task]
+            finals += [r["final"] for r in runs]
+            cells.append(" / ".join(_cell(r) for r in runs) or "not run")
+        mean = f"{statistics.mean(finals):.1f} ({len(finals)} runs)" if finals else "-"
+        rows.append([setting.name, setting.batch_size, " ".join(setting.flags) or "(defaults)", *cells, mean])
+    headers = ["setting", "batch", "flags", *[f"{t}: final (SR5) per seed" for t in tasks], "mean final"]
+    body = f"{len(records)} of {planned} planned runs done.\n\n" + md_table(headers, rows)
+    return body, {"runs": [records[k] for k in sorted(records)]}
+
+
+def main() -> None:
+    p = base_parser(__doc__.splitlines()[0])
+    p.add_argument("--phase", choices=["screen", "confirm"], default="screen")
+    p.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
+    p.add_argument("--settings", default=",".join(SETTINGS), help="which settings (default: all)")
+    p.add_argument("--variant", choices=["tiny", "base"], default="base")
+    p.add_argument("--budget-samples", type=int, default=200_000, help="training samples per run (steps x batch)")
+    p.add_argument("--evaluations", type=int, default=5, help="evaluations during training (SR5 needs >= 5)")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per evaluation")
+    p.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (one sitting)")
+    p.add_argument("--work", type=Path, default=ROOT / "outputs" / "recipe")
+    p.add_argument("--report-only", action="store_true", help="train nothing: table the runs in --work")
+    args = p.parse_args()
+    tasks = args.tasks.split(",")
+    unknown = [s for s in args.settings.split(",") if s not in SETTINGS]
+    if unknown:
+        p.error(f"unknown settings {unknown}; choose from {sorted(SETTINGS)}")
+    settings = [SETTINGS[s] for s in args.settings.split(",")]
+    records = load_records(args.work, args.variant, tasks, args.budget_samples)
+    todo = [(s, seed, t) for s, seed in plan(args.phase, settings, records, tasks) for t in tasks]
+    new = 0
+    for setting, seed, task in todo:
+        if args.report_only or (setting.name, task, seed) in records:
+            continue
+        if args.max_runs is not None and new >= args.max_runs:
+            break
+        print(f"run {len(records) + 1}: {setting.name}, {task}, seed {seed}", flush=True)
+        records[(setting.name, task, seed)] = run_one(
+            args.work, args.variant, task, setting, seed, args.budget_samples, args.evaluations, args.episodes
+        )
+        new += 1
+    planned = len(settings) * len(tasks) + 2 * len(CONFIRM_SEEDS) * len(tasks)
+    body, data = report(records, tasks, planned)
+    header = (
+        f"PocketDP3-{args.variant}, {args.budget_samples:,} training samples per run, {args.evaluations} evaluations "
+        f"of {args.episodes} fresh evaluation-stream episodes during training (each its own round); final = the "
+        "last evaluation, SR5 = mean of the 5 best evaluations.\n\n"
+    )
+    write_results(args, f"recipe_{args.variant}", "CPU recipe search", header + body, data, machine_info(args.device))
+
+
+if __name__ == "__main__":
+    main()

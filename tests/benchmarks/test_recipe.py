@@ -1,0 +1,67 @@
+"""The recipe search's plan, budget and report (benchmarks/recipe.py); its runs are the stock lerobot-train of
+benchmarks/success.py, tested there."""
+
+import dataclasses
+import json
+
+import pytest
+
+from benchmarks import recipe
+from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
+
+TASKS = ["adroit-door", "assembly-v3"]
+
+
+def _record(setting: str, task: str, seed: int, final: float) -> dict:
+    return {"setting": setting, "task": task, "seed": seed, "final": final, "sr5": final - 1}
+
+
+@pytest.mark.parametrize(("batch", "steps"), [(64, 3125), (128, 1562), (256, 781)])
+def test_every_setting_trains_on_the_same_number_of_samples(batch, steps):
+    assert recipe.Setting("x", batch, (), "").steps(200_000) == steps
+
+
+@pytest.mark.parametrize("setting", list(recipe.SETTINGS.values()), ids=list(recipe.SETTINGS))
+def test_a_setting_only_sets_config_fields_that_exist(setting):
+    fields = {f.name for f in dataclasses.fields(PocketDP3Config)}
+    for flag in setting.flags:
+        key, _, value = flag.removeprefix("--policy.").partition("=")
+        assert flag.startswith("--policy.") and key in fields and value, flag
+
+
+def test_the_paper_setting_is_the_configs_defaults():
+    assert recipe.SETTINGS["paper"].flags == ()
+
+
+def test_confirm_takes_the_two_best_screened_settings_with_the_other_seeds():
+    settings = list(recipe.SETTINGS.values())
+    finals = {"lr1e-3": 80.0, "lr3e-4": 60.0}
+    records = {(s.name, t, 0): _record(s.name, t, 0, finals.get(s.name, 10.0)) for s in settings for t in TASKS}
+    pairs = recipe.plan("confirm", settings, records, TASKS)
+    assert [(s.name, seed) for s, seed in pairs] == [("lr1e-3", 1), ("lr1e-3", 2), ("lr3e-4", 1), ("lr3e-4", 2)]
+    assert [(s.name, seed) for s, seed in recipe.plan("screen", settings, {}, TASKS)] == [(s.name, 0) for s in settings]
+
+
+def test_confirm_refuses_an_unfinished_screen_and_names_what_is_missing():
+    settings = [recipe.SETTINGS["paper"], recipe.SETTINGS["lr1e-3"]]
+    records = {("paper", t, 0): _record("paper", t, 0, 50.0) for t in TASKS}
+    with pytest.raises(SystemExit, match=r"\('lr1e-3', 'adroit-door'\)"):
+        recipe.plan("confirm", settings, records, TASKS)
+
+
+def test_records_are_found_again_and_the_report_counts_what_is_done(tmp_path):
+    setting = recipe.SETTINGS["lr1e-3"]
+    for task, final in zip(TASKS, (40.0, 70.0), strict=True):
+        run = recipe.run_dir(tmp_path, "base", task, setting, 0, 200_000)
+        run.mkdir(parents=True)
+        (run / "record.json").write_text(json.dumps(_record(setting.name, task, 0, final)))
+    # a stopped run (no record.json) does not count
+    recipe.run_dir(tmp_path, "base", TASKS[0], recipe.SETTINGS["paper"], 0, 200_000).mkdir(parents=True)
+    records = recipe.load_records(tmp_path, "base", TASKS, 200_000)
+    assert sorted(records) == [("lr1e-3", "adroit-door", 0), ("lr1e-3", "assembly-v3", 0)]
+    body, data = recipe.report(records, TASKS, planned=22)
+    assert body.startswith("2 of 22 planned runs done.")
+    row = next(line for line in body.splitlines() if line.startswith("| lr1e-3 |"))
+    assert "40 (39)" in row and "70 (69)" in row and "55.0 (2 runs)" in row
+    assert next(line for line in body.splitlines() if line.startswith("| paper |")).count("not run") == 2
+    assert len(data["runs"]) == 2
