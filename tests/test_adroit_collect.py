@@ -3,19 +3,15 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from fixtures.cli import BIN, run_cli, tiny_train_command
 from lerobot_pocketdp3.collect import COLLECTION_INFO_FILE, CollectConfig, CollectionError, Suite, collect, main
-from lerobot_pocketdp3.compat import tracker_flags
 from lerobot_pocketdp3.envs import env_type_for
 
-BIN = Path(sys.executable).parent
 # The door expert opens the door from about env step 27 on, so 40-step episodes pass DP3's keep rule (goal on >= 10
 # simulator steps) with room to spare.
 STEPS = 40
@@ -91,31 +87,15 @@ def test_unknown_adroit_task_is_a_clear_cli_error(tmp_path, capsys):
     assert "did you mean door" in capsys.readouterr().err and not (tmp_path / "d").exists()
 
 
-def _run(cmd: list[str]) -> None:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
-    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
-    assert result.returncode == 0, f"{cmd[0]} failed:\n{result.stderr[-4000:]}"
-
-
 @pytest.mark.slow
 def test_lerobot_train_and_eval_on_adroit_pointcloud(door_data, tmp_path):
     run = tmp_path / "run"
     # lerobot-train evaluates on the env during training (2 steps, one 4-step evaluation of 2 episodes) ...
-    _run(
-        [
-            str(BIN / "lerobot-train"),
-            "--policy.type=pocketdp3",
-            "--policy.push_to_hub=false",
-            "--policy.device=cpu",
-            "--dataset.repo_id=local/ad",
-            f"--dataset.root={door_data}",
-            "--steps=2",
-            "--batch_size=4",
-            "--save_freq=2",
-            "--log_freq=1",
-            "--num_workers=0",
-            *tracker_flags(),
-            f"--output_dir={run}",
+    run_cli(
+        tiny_train_command(
+            door_data,
+            "local/ad",
+            run,
             "--env.type=adroit_pointcloud",
             "--env.task=adroit-door",
             "--env.episode_length=4",
@@ -123,13 +103,13 @@ def test_lerobot_train_and_eval_on_adroit_pointcloud(door_data, tmp_path):
             "--eval.n_episodes=2",
             "--eval.batch_size=2",
             "--eval.use_async_envs=false",
-        ]
+        )
     )
     ckpt = run / "checkpoints" / "last" / "pretrained_model"
     assert json.loads((ckpt / "config.json").read_text())["output_features"]["action"]["shape"] == [28]
     # ... and lerobot-eval scores the checkpoint on evaluation scenes.
     out = tmp_path / "eval"
-    _run(
+    run_cli(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={ckpt}",

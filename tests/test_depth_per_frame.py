@@ -10,9 +10,6 @@ episodes, so only the per-frame extrinsics put the block where it is.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +17,7 @@ import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
+from fixtures.cli import run_cli, tiny_train_command
 from fixtures.depth_scene import BLOCK_HALF, BLOCK_TOP, BOX, ROT_OPENCV, depth_metres, depth_raw
 from lerobot_pocketdp3.camera import (
     CameraCalibration,
@@ -35,7 +33,6 @@ from lerobot_pocketdp3.processor_pocketdp3 import DepthToPointCloudStep
 KEY = "observation.images.top_depth"
 K_KEY, T_KEY = "observation.intrinsics.top", "observation.extrinsics.top"
 H, W = 96, 128
-BIN = Path(sys.executable).parent
 OFFSETS = ((0.0, 0.0), (0.0625, -0.0390625))  # float32-exact: the camera's (x, y) over the table in the two episodes
 
 
@@ -215,14 +212,6 @@ def write_dataset(root: Path, frames_per_episode: int = 8):
     return root
 
 
-def _run(cmd: list[str]) -> subprocess.CompletedProcess:
-    # LeRobot's own dataset reader (the plugin's import-time loader does not fit LeRobot 0.7.1's reader).
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "POCKETDP3_FAST_LOADER": "0"}
-    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
-    assert result.returncode == 0, f"{cmd[0]} failed:\n{result.stderr[-4000:]}"
-    return result
-
-
 @pytest.mark.slow
 def test_lerobot_train_then_act_and_convert_with_per_frame_calibration(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -238,25 +227,16 @@ def test_lerobot_train_then_act_and_convert_with_per_frame_calibration(tmp_path)
     assert info["features"][K_KEY]["shape"] == [3, 3] and info["features"][T_KEY]["shape"] == [4, 4]
     box = "[" + ",".join(map(str, BOX)) + "]"
     run = tmp_path / "run"
-    _run(
-        [
-            str(BIN / "lerobot-train"),
-            "--policy.type=pocketdp3",
-            "--policy.push_to_hub=false",
-            "--policy.device=cpu",
-            "--dataset.repo_id=local/per-frame",
-            f"--dataset.root={root}",
+    run_cli(
+        tiny_train_command(
+            root,
+            "local/per-frame",
+            run,
             f"--policy.depth_key={KEY}",
             f"--policy.depth_box={box}",
             "--policy.depth_n_points=64",
             "--policy.depth_pixel_stride=2",
-            "--steps=2",
-            "--batch_size=4",
-            "--save_freq=2",
-            "--log_freq=1",
-            "--num_workers=0",
-            f"--output_dir={run}",
-        ]
+        )
     )
     ckpt = run / "checkpoints" / "last" / "pretrained_model"
     saved = json.loads((ckpt / "policy_preprocessor.json").read_text())

@@ -5,7 +5,7 @@ import copy
 import pytest
 import torch
 
-from fixtures.configs import METAWORLD_SHAPES, make_batch, make_config
+from fixtures.configs import METAWORLD_SHAPES, make_batch, make_config, overfit_losses
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters
 from lerobot_pocketdp3.network.layers import sinusoidal_embedding
 
@@ -65,17 +65,7 @@ def test_policy_without_state_feature():
 
 def test_loss_falls_when_overfitting_a_tiny_batch():
     policy = make_policy(use_ema=False)
-    batch = make_batch(policy.config, batch_size=8)
-    opt = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
-    g = torch.Generator().manual_seed(0)
-    losses = []
-    for _ in range(150):
-        loss, _ = policy.forward(batch, generator=g)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    first, last = overfit_losses(policy, steps=150)
     assert last < 0.25 * first, (first, last)
 
 

@@ -6,8 +6,6 @@ the README)."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -15,8 +13,9 @@ import numpy as np
 import pytest
 import torch
 
+from fixtures.cli import BIN, run_cli, tiny_train_command
 from lerobot_pocketdp3.camera import read_dataset_calibration
-from lerobot_pocketdp3.compat import depth_eval_flags, sync_inference_engine, tracker_flags
+from lerobot_pocketdp3.compat import depth_eval_flags, sync_inference_engine
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
 from lerobot_pocketdp3.depth import DepthToPointCloud
 from lerobot_pocketdp3.envs.metaworld import MetaWorldPointCloudEnv, MetaWorldPointCloudEnvConfig
@@ -26,16 +25,8 @@ from lerobot_pocketdp3.record_metaworld_depth import DEPTH_KEY, metaworld_depth_
 
 pytestmark = pytest.mark.slow
 
-BIN = Path(sys.executable).parent
 TASK = "coffee-button-v3"  # its expert succeeds within 50 steps
 DH, DW = 120, 160  # a small depth resolution keeps the test quick; the README's run uses 480 x 640
-
-
-def _run(cmd: list[str]) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
-    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
-    assert result.returncode == 0, f"{cmd[0]} failed:\n{result.stderr[-4000:]}"
-    return result
 
 
 def test_env_raw_depth_through_the_step_matches_the_env_points():
@@ -112,32 +103,22 @@ def test_lerobot_train_on_the_fly_then_lerobot_eval_on_raw_depth(recorded, tmp_p
     root, _ = recorded
     box = get_task(TASK).box
     run = tmp_path / "run"
-    _run(
-        [
-            str(BIN / "lerobot-train"),
-            "--policy.type=pocketdp3",
-            "--policy.push_to_hub=false",
-            "--policy.device=cpu",
-            "--dataset.repo_id=local/mw-depth",
-            f"--dataset.root={root}",
+    run_cli(
+        tiny_train_command(
+            root,
+            "local/mw-depth",
+            run,
             f"--policy.depth_key={DEPTH_KEY}",
             f"--policy.depth_box=[{','.join(map(str, (*box.low, *box.high)))}]",
             "--policy.depth_pixel_stride=1",
-            "--steps=2",
-            "--batch_size=4",
-            "--save_freq=2",
-            "--log_freq=1",
-            "--num_workers=0",
-            *tracker_flags(),
-            f"--output_dir={run}",
-        ]
+        )
     )
     ckpt = run / "checkpoints" / "last" / "pretrained_model"
     pre = json.loads((ckpt / "policy_preprocessor.json").read_text())
     names = [s.get("registry_name") for s in pre["steps"]]
     assert "pocketdp3_depth_to_pointcloud" in names  # the checkpoint carries the depth step and its camera
     out = tmp_path / "eval"
-    _run(
+    run_cli(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={ckpt}",
@@ -160,7 +141,7 @@ def test_lerobot_train_on_the_fly_then_lerobot_eval_on_raw_depth(recorded, tmp_p
     assert result["overall"]["n_episodes"] == 1
 
     # The robot loop's dry run replays the recorded episode through the same preprocessing and policy.
-    rollout = _run(
+    rollout = run_cli(
         [
             sys.executable,
             str(Path(__file__).parents[2] / "examples" / "robot_rollout.py"),

@@ -6,25 +6,13 @@ lerobot-eval runs on ``--env.type=metaworld_pointcloud`` and must write ``eval_i
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
+from fixtures.cli import BIN, run_cli, tiny_train_command
 from lerobot_pocketdp3.collect import CollectConfig, collect
-from lerobot_pocketdp3.compat import tracker_flags
 
-BIN = Path(sys.executable).parent
 TASK = "coffee-button-v3"  # its expert succeeds within 50 steps
-
-
-def _run(cmd: list[str]) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
-    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
-    assert result.returncode == 0, f"{cmd[0]} failed:\n{result.stderr[-4000:]}"
-    return result
 
 
 @pytest.mark.slow
@@ -32,28 +20,12 @@ def test_lerobot_eval_on_the_point_cloud_env_writes_eval_info(tmp_path):
     data = tmp_path / "data"
     collect(CollectConfig(task=TASK, episodes=2, max_steps=50, root=data, repo_id="local/mw-eval", progress=False))
     run = tmp_path / "run"
-    _run(
-        [
-            str(BIN / "lerobot-train"),
-            "--policy.type=pocketdp3",
-            "--policy.push_to_hub=false",
-            "--policy.device=cpu",
-            "--dataset.repo_id=local/mw-eval",
-            f"--dataset.root={data}",
-            "--steps=2",
-            "--batch_size=4",
-            "--save_freq=2",
-            "--log_freq=1",
-            "--num_workers=0",
-            *tracker_flags(),
-            f"--output_dir={run}",
-        ]
-    )
+    run_cli(tiny_train_command(data, "local/mw-eval", run))
     ckpt = run / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "config.json").is_file()
 
     out = tmp_path / "eval"
-    _run(
+    run_cli(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={ckpt}",

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from fixtures.configs import make_batch, make_config
+from fixtures.configs import make_batch, make_config, overfit_losses
 from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy, count_parameters
 from lerobot_pocketdp3.network.ablations import ConditionalUNet1D, VanillaMLPDenoiser
@@ -45,17 +45,7 @@ def test_shapes_and_clipped_samples(denoiser, batch_size):
 def test_loss_falls_when_overfitting_a_tiny_batch(denoiser):
     torch.manual_seed(0)
     policy = PocketDP3Policy(make_config(denoiser=denoiser, use_ema=False))
-    batch = make_batch(policy.config, batch_size=8)
-    opt = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
-    g = torch.Generator().manual_seed(0)
-    losses = []
-    for _ in range(120):
-        loss, _ = policy.forward(batch, generator=g)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    first, last = overfit_losses(policy, steps=120)
     assert last < 0.5 * first, (first, last)
 
 
