@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fixtures.cli import BIN, run_cli, tiny_train_command
+from fixtures.cli import run_cli, small_eval_command, tiny_train_command
 from lerobot_pocketdp3.collect import COLLECTION_INFO_FILE, CollectConfig, CollectionError, Suite, collect, main
 from lerobot_pocketdp3.envs import env_type_for
 
@@ -110,19 +110,15 @@ def test_lerobot_train_and_eval_on_adroit_pointcloud(door_data, tmp_path):
     # ... and lerobot-eval scores the checkpoint on evaluation scenes.
     out = tmp_path / "eval"
     run_cli(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={ckpt}",
-            "--policy.device=cpu",
-            "--env.type=adroit_pointcloud",
-            "--env.task=door",
+        small_eval_command(
+            ckpt,
+            "adroit_pointcloud",
+            "door",
+            2,
+            out,
             "--env.episode_length=6",
-            "--eval.n_episodes=2",
-            "--eval.batch_size=2",
-            "--eval.use_async_envs=false",
             "--seed=1000",
-            f"--output_dir={out}",
-        ]
+        )
     )
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["pc_success"] <= 100.0

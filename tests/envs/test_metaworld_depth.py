@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from fixtures.cli import BIN, run_cli, tiny_train_command
+from fixtures.cli import run_cli, small_eval_command, tiny_train_command
 from lerobot_pocketdp3.camera import read_dataset_calibration
 from lerobot_pocketdp3.compat import depth_eval_flags, sync_inference_engine
 from lerobot_pocketdp3.configuration_pocketdp3 import OBS_POINTCLOUD
@@ -119,23 +119,19 @@ def test_lerobot_train_on_the_fly_then_lerobot_eval_on_raw_depth(recorded, tmp_p
     assert "pocketdp3_depth_to_pointcloud" in names  # the checkpoint carries the depth step and its camera
     out = tmp_path / "eval"
     run_cli(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={ckpt}",
-            "--policy.device=cpu",
-            "--env.type=metaworld_pointcloud",
-            f"--env.task={TASK}",
+        small_eval_command(
+            ckpt,
+            "metaworld_pointcloud",
+            TASK,
+            1,
+            out,
             "--env.use_depth=true",
             f"--env.depth_height={DH}",
             f"--env.depth_width={DW}",
             "--env.episode_length=10",
             "--env.use_pixels=false",
-            "--eval.n_episodes=1",
-            "--eval.batch_size=1",
-            "--eval.use_async_envs=false",
-            f"--output_dir={out}",
             *depth_eval_flags(DEPTH_KEY),
-        ]
+        )
     )
     result = json.loads((out / "eval_info.json").read_text())
     assert result["overall"]["n_episodes"] == 1

@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from fixtures.cli import BIN, run_cli, tiny_train_command
+from fixtures.cli import run_cli, small_eval_command, tiny_train_command
 from lerobot_pocketdp3.collect import CollectConfig, collect
 
 TASK = "coffee-button-v3"  # its expert succeeds within 50 steps
@@ -26,19 +26,15 @@ def test_lerobot_eval_on_the_point_cloud_env_writes_eval_info(tmp_path):
 
     out = tmp_path / "eval"
     run_cli(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={ckpt}",
-            "--policy.device=cpu",
-            "--env.type=metaworld_pointcloud",
-            f"--env.task={TASK}",
+        small_eval_command(
+            ckpt,
+            "metaworld_pointcloud",
+            TASK,
+            2,
+            out,
             "--env.episode_length=12",
-            "--eval.n_episodes=2",
-            "--eval.batch_size=2",
-            "--eval.use_async_envs=false",
             "--seed=1000",
-            f"--output_dir={out}",
-        ]
+        )
     )
     info = json.loads((out / "eval_info.json").read_text())
     overall = info["overall"]
