@@ -112,8 +112,10 @@ def run_one(
     run = run_dir(work, variant, task, setting, seed, budget)
     shutil.rmtree(run, ignore_errors=True)
     data = collect(task, work, images=False)
-    steps = setting.steps(budget)
-    eval_freq = max(steps // evaluations, 1)
+    # The last evaluation is at the last step (the final weights): the steps are a multiple of the evaluation period,
+    # at most evaluations - 1 steps short of the budget.
+    eval_freq = max(setting.steps(budget) // evaluations, 1)
+    steps = eval_freq * evaluations
     t0 = time.time()
     train(
         variant,
