@@ -150,7 +150,25 @@ class Suite:
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """Everything one collection run needs."""
+    """Everything one collection run needs.
+
+    Args:
+        task: a MetaWorld v3 task (``assembly-v3``) or ``adroit-door`` / ``adroit-hammer`` / ``adroit-pen``.
+        root: where the dataset is written (staged, moved there when complete).
+        repo_id: the dataset's repo id.
+        episodes: successful expert episodes to keep.
+        seed_start: the first demo-stream seed; a rejected seed is skipped for the next one.
+        max_retries: failed expert episodes tolerated in all before giving up.
+        max_steps: episode length in env steps; None takes the suite's (DP3: MetaWorld 200, Adroit 100).
+        min_success_steps: keep an episode only if it succeeded on at least this many steps; None takes the suite's
+            (DP3: MetaWorld 5 env steps, Adroit 10 simulator steps).
+        n_points: points per cloud.
+        image_size: side of the square rendered camera image.
+        include_image: record ``observation.image``; without it collection runs about twice as fast (depth only).
+        overwrite: replace a dataset already at ``root`` (only once the new one is complete).
+        image_writer_threads: LeRobot's image writer threads.
+        progress: show a progress bar.
+    """
 
     task: str
     root: Path
@@ -158,16 +176,11 @@ class CollectConfig:
     episodes: int = 10
     seed_start: int = 0
     max_retries: int = 20
-    """Failed expert episodes tolerated in all before giving up."""
     max_steps: int | None = None
-    """Episode length in env steps; None takes the suite's (DP3: MetaWorld 200, Adroit 100)."""
     min_success_steps: int | None = None
-    """Keep an episode only if it succeeded on at least this many steps; None takes the suite's (DP3: MetaWorld
-    5 env steps, Adroit 10 simulator steps)."""
     n_points: int = 512
     image_size: int = 128
     include_image: bool = True
-    """Record ``observation.image``; without it collection runs about twice as fast (depth only)."""
     overwrite: bool = False
     image_writer_threads: int = 1
     progress: bool = True

@@ -464,6 +464,8 @@ class PointCloudEnvConfig(EnvConfig):
     control_mode: ClassVar[str]  # what an action commands, in LeRobot 0.7's terms: "delta" or "position"
     robot_type: ClassVar[str]
     suite_name: ClassVar[str]  # how errors name the suite's tasks
+    gym_fields: ClassVar[tuple[str, ...]] = ("n_points", "image_size", "episode_length", "use_pixels", "fast_render")
+    """The fields passed to the env as they are (:attr:`gym_kwargs`)."""
 
     episode_length: int = 0
     n_points: int = 512
@@ -510,14 +512,8 @@ class PointCloudEnvConfig(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict[str, Any]:
-        """The env's arguments (a suite adds its own)."""
-        return {
-            "n_points": self.n_points,
-            "image_size": self.image_size,
-            "episode_length": self.episode_length,
-            "use_pixels": self.use_pixels,
-            "fast_render": self.fast_render,
-        }
+        """The env's arguments: the config's fields named in ``gym_fields`` (a suite names its own there)."""
+        return {name: getattr(self, name) for name in self.gym_fields}
 
     def require_simulator(self) -> None:
         """Raises ImportError naming the extra to install when the suite's simulator is missing (cheap check)."""

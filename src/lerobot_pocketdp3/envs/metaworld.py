@@ -300,6 +300,13 @@ class MetaWorldPointCloudEnvConfig(base.PointCloudEnvConfig):
     control_mode: ClassVar[str] = "delta"  # end-effector displacement and gripper
     robot_type: ClassVar[str] = "sawyer"
     suite_name: ClassVar[str] = "MetaWorld v3"
+    gym_fields: ClassVar[tuple[str, ...]] = (
+        *base.PointCloudEnvConfig.gym_fields,
+        "terminate_on_success",
+        "use_depth",
+        "depth_height",
+        "depth_width",
+    )
 
     task: str = "assembly-v3"
     fps: int = CONTROL_FPS
@@ -325,16 +332,6 @@ class MetaWorldPointCloudEnvConfig(base.PointCloudEnvConfig):
 
     def action_dim(self) -> int:
         return ACTION_DIM
-
-    @property
-    def gym_kwargs(self) -> dict[str, Any]:
-        return {
-            **super().gym_kwargs,
-            "terminate_on_success": self.terminate_on_success,
-            "use_depth": self.use_depth,
-            "depth_height": self.depth_height,
-            "depth_width": self.depth_width,
-        }
 
     def require_simulator(self) -> None:
         require_metaworld()

@@ -11,20 +11,23 @@ from torch import Tensor
 
 from ..configuration_pocketdp3 import PocketDP3Config
 
+SCHEDULE_FIELDS = (
+    "num_train_timesteps",
+    "beta_start",
+    "beta_end",
+    "beta_schedule",
+    "clip_sample",
+    "clip_sample_range",
+    "set_alpha_to_one",
+    "steps_offset",
+    "prediction_type",
+)
+"""The fields of :class:`PocketDP3Config` that are diffusers ``DDIMScheduler`` arguments of the same name."""
+
 
 def make_noise_scheduler(config: PocketDP3Config) -> DDIMScheduler:
     """The diffusers DDIM scheduler of the config's noise schedule (training noise, inference timesteps)."""
-    return DDIMScheduler(
-        num_train_timesteps=config.num_train_timesteps,
-        beta_start=config.beta_start,
-        beta_end=config.beta_end,
-        beta_schedule=config.beta_schedule,
-        clip_sample=config.clip_sample,
-        clip_sample_range=config.clip_sample_range,
-        set_alpha_to_one=config.set_alpha_to_one,
-        steps_offset=config.steps_offset,
-        prediction_type=config.prediction_type,
-    )
+    return DDIMScheduler(**{name: getattr(config, name) for name in SCHEDULE_FIELDS})
 
 
 DDIM_VARIANTS = ("textbook", "legacy")
