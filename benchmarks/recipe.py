@@ -15,7 +15,7 @@ The search runs in two phases over the tasks (default Adroit door, MetaWorld ass
 
 It is resumable: each finished run writes ``record.json`` last, a run without one is trained again from the start,
 and ``--report-only`` tables what exists. The report names every setting, how many of the planned runs are done and
-which are missing. Results: ``benchmarks/results/recipe_<variant>_<tag>.md`` and ``.json``.
+which are missing. Results: ``benchmarks/results/recipe_<tag>.md`` and ``.json`` (tag: the device by default).
 """
 
 from __future__ import annotations
@@ -167,10 +167,25 @@ def report(records: dict[tuple[str, str, int], dict], tasks: list[str], planned:
             runs = [records[k] for k in sorted(records) if k[0] == setting.name and k[1] == task]
             finals += [r["final"] for r in runs]
             cells.append(" / ".join(_cell(r) for r in runs) or "not run")
-        mean = f"{statistics.mean(finals):.1f} ({len(finals)} runs)" if finals else "-"
+        mean = f"{statistics.mean(finals):.1f} ({len(finals)} run{'s' if len(finals) > 1 else ''})" if finals else "-"
         rows.append([setting.name, setting.batch_size, " ".join(setting.flags) or "(defaults)", *cells, mean])
     headers = ["setting", "batch", "flags", *[f"{t}: final (SR5) per seed" for t in tasks], "mean final"]
-    body = f"{len(records)} of {planned} planned runs done.\n\n" + md_table(headers, rows)
+    curves = [
+        [
+            r["setting"],
+            r["task"],
+            r["seed"],
+            r["steps"],
+            ", ".join(f"{e['step']}: {e['success']:.0f}" for e in r["evaluations"]),
+        ]
+        for r in (records[k] for k in sorted(records))
+    ]
+    body = (
+        f"{len(records)} of {planned} planned runs done.\n\n"
+        + md_table(headers, rows)
+        + "\n\nEvery run's evaluations (step: success %):\n\n"
+        + md_table(["setting", "task", "seed", "steps", "evaluations"], curves)
+    )
     return body, {"runs": [records[k] for k in sorted(records)]}
 
 
@@ -210,9 +225,11 @@ def main() -> None:
     header = (
         f"PocketDP3-{args.variant}, {args.budget_samples:,} training samples per run, {args.evaluations} evaluations "
         f"of {args.episodes} fresh evaluation-stream episodes during training (each its own round); final = the "
-        "last evaluation, SR5 = mean of the 5 best evaluations.\n\n"
+        "last evaluation, SR5 = mean of the 5 best evaluations."
+        + (" Tabled with --report-only from the finished runs in --work." if args.report_only else "")
+        + "\n\n"
     )
-    write_results(args, f"recipe_{args.variant}", "CPU recipe search", header + body, data, machine_info(args.device))
+    write_results(args, "recipe", "CPU recipe search", header + body, data, machine_info(args.device))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,16 @@ TASKS = ["adroit-door", "assembly-v3"]
 
 
 def _record(setting: str, task: str, seed: int, final: float) -> dict:
-    return {"setting": setting, "task": task, "seed": seed, "final": final, "sr5": final - 1}
+    evaluations = [{"step": 10, "success": 0.0}, {"step": 20, "success": final}]
+    return {
+        "setting": setting,
+        "task": task,
+        "seed": seed,
+        "final": final,
+        "sr5": final - 1,
+        "steps": 20,
+        "evaluations": evaluations,
+    }
 
 
 @pytest.mark.parametrize(("batch", "steps"), [(64, 3125), (128, 1562), (256, 781)])
@@ -65,3 +74,4 @@ def test_records_are_found_again_and_the_report_counts_what_is_done(tmp_path):
     assert "40 (39)" in row and "70 (69)" in row and "55.0 (2 runs)" in row
     assert next(line for line in body.splitlines() if line.startswith("| paper |")).count("not run") == 2
     assert len(data["runs"]) == 2
+    assert "| lr1e-3 | assembly-v3 | 0 | 20 | 10: 0, 20: 70 |" in body
