@@ -67,23 +67,15 @@ def probe() -> dict:
     return report
 
 
-def _camera_still_patches_save_episode() -> bool:
-    import lerobot_pocketdp3.cameras as cameras
-
-    return hasattr(cameras, "install_dataset_hook")
-
-
 def test_import_changes_no_lerobot_class_module_env_or_setting(probe):
-    assert [c for c in probe["class_changes"] if c != SAVE_EPISODE] == []
+    assert probe["class_changes"] == []
     assert probe["module_changes"] == []
     assert probe["env_changes"] == []  # MUJOCO_GL among them: the sim envs no longer set it
     assert probe["setting_changes"] == []
 
 
 def test_import_leaves_save_episode_alone(probe):
-    if _camera_still_patches_save_episode():
-        pytest.skip("the calibrated camera's LeRobotDataset.save_episode hook is removed on the depth branch")
-    assert SAVE_EPISODE not in probe["class_changes"]
+    assert SAVE_EPISODE not in probe["class_changes"]  # the calibrated camera records without patching it
 
 
 def test_import_registers_policy_processors_envs_and_camera():
@@ -170,7 +162,7 @@ def test_lerobot_train_keeps_lerobots_reader_unless_it_trains_pocketdp3(tmp_path
     line = next(x for x in result.stdout.splitlines() if x.startswith("TRAIN_PROBE "))
     report = json.loads(line.removeprefix("TRAIN_PROBE "))
     assert report["plugin_imported"]  # LeRobot's plugin discovery imported PocketDP3 in both runs
-    assert report["lerobots_own"]["LeRobotDataset.save_episode"] or _camera_still_patches_save_episode()
+    assert report["lerobots_own"]["LeRobotDataset.save_episode"]
     fast = policy == "pocketdp3"
     method = fast_loading.patched_method()  # get_items on LeRobot 0.7, _query_hf_dataset on 0.6
     assert report["lerobots_own"][f"DatasetReader.{method}"] is not fast
