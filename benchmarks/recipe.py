@@ -76,6 +76,10 @@ SETTINGS: dict[str, Setting] = {
 }
 
 
+# The library's named recipes (lerobot_pocketdp3.recipes) -> the setting of this search each was shipped from.
+SHIPPED = {"paper": "paper", "cpu": "lr1e-3"}
+
+
 def run_dir(work: Path, variant: str, task: str, setting: Setting, seed: int, budget: int) -> Path:
     return work / "runs" / variant / task / f"{setting.name}_samples{budget}_seed{seed}"
 

@@ -17,6 +17,8 @@ case "$TASK" in
 esac
 export VARIANT="${VARIANT:-$default_variant}" STEPS="${STEPS:-$default_steps}" BATCH="${BATCH:-$default_batch}"
 export EVAL_FREQ="${EVAL_FREQ:-$default_eval_freq}" EVAL_EPISODES="${EVAL_EPISODES:-10}"
+# The training recipe (python -m lerobot_pocketdp3.recipes list): "paper" is the config's defaults.
+export RECIPE="${RECIPE:-paper}"
 # bf16 autocast where this machine runs bf16 natively (AMX / AVX512-BF16 CPU, CUDA), else fp32; AMP=true|false overrides.
 export AMP="${AMP:-auto}"
 precision="$(python -m lerobot_pocketdp3.precision --request "$AMP" --describe)"
@@ -30,7 +32,7 @@ mkdir -p "$OUT"
 echo "== 1/3 collect 10 expert demos of $TASK"
 examples/collect.sh 2>&1 | tee "$OUT/collect.log" | quiet
 t_collect=$(date +%s)
-echo "== 2/3 train PocketDP3-$VARIANT for $STEPS steps (batch $BATCH, $precision)$([ "$EVAL_FREQ" -gt 0 ] && echo ", evaluating every $EVAL_FREQ steps on $EVAL_EPISODES episodes")"
+echo "== 2/3 train PocketDP3-$VARIANT for $STEPS steps (batch $BATCH, $precision, recipe $RECIPE)$([ "$EVAL_FREQ" -gt 0 ] && echo ", evaluating every $EVAL_FREQ steps on $EVAL_EPISODES episodes")"
 rm -rf "$RUN"
 examples/train.sh 2>&1 | tr '\r' '\n' | grep --line-buffered -E "ot_train.py.*(step:[0-9]+[0-9K]* |Eval policy|End of training)|Suite overall" \
   | sed -u -E "s/.*ot_train.py:[0-9]+ //; s/.*'pc_success': ([0-9]+)[0-9.]*, 'n_episodes': ([0-9]+).*/  success \1% of \2 episodes/" || true

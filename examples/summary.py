@@ -106,6 +106,7 @@ def main() -> None:
         "demo_scenes": demo_scenes,
         "training_curve": [(pt.step, pt.success, pt.train_minutes) for pt in points],
         "training_precision": trained_in,
+        "training_recipe": os.environ.get("RECIPE", "paper"),
         "hardware": describe_device("cpu"),
         "parameters": count_parameters(policy),
         "ms_per_action_chunk": latency,
@@ -132,7 +133,7 @@ def main() -> None:
             f"  during training ({describe_scenes(train_scenes)}, each time): {curve_txt}; "
             f"mean of the {best} best of {len(points)} evaluations: {sr5(points, min_evaluations=1):.0f}%"
         )
-    print(f"  trained in {trained_in} on {describe_device('cpu')}")
+    print(f"  trained in {trained_in} on {describe_device('cpu')}, recipe {summary['training_recipe']}")
     print(f"  parameters: {count_parameters(policy):,} ({count_parameters(policy) / 1e6:.2f}M)")
     print(
         f"  latency: {latency:.1f} ms per action chunk of {policy.config.n_action_steps} actions "

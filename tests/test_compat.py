@@ -20,7 +20,9 @@ from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_pocketdp3 import compat
+from lerobot_pocketdp3.configuration_pocketdp3 import PocketDP3Config
 from lerobot_pocketdp3.precision import resolve_use_amp
+from lerobot_pocketdp3.recipes import RECIPES
 
 BIN = Path(sys.executable).parent
 TRAIN_FIELDS = {f.name for f in dataclasses.fields(TrainPipelineConfig)}
@@ -101,8 +103,10 @@ def test_env_configs_build_envs_the_way_the_installed_release_asks():
 @pytest.mark.slow
 @pytest.mark.parametrize("env_type", list(ENVS))
 def test_examples_train_with_evaluation_then_evaluate(env_type, tmp_path):
-    """examples/train.sh (lerobot-train with evaluation, its flags from compat) and examples/evaluate.sh."""
+    """examples/train.sh (lerobot-train with evaluation, its flags from compat, a named recipe's flags) and
+    examples/evaluate.sh. One env trains with the ``cpu`` recipe, the other with the default (``paper``)."""
     task, group, state_dim, action_dim = ENVS[env_type]
+    recipe = "cpu" if env_type == "metaworld_pointcloud" else None
     data, run, out = tmp_path / "data", tmp_path / "run", tmp_path / "eval"
     _write_dataset(data, state_dim, action_dim)
     scripts = {"PATH": f"{BIN}{os.pathsep}{os.environ['PATH']}", "TASK": task, "USE_PIXELS": "false"}
@@ -119,12 +123,16 @@ def test_examples_train_with_evaluation_then_evaluate(env_type, tmp_path):
         WORKERS="0",
         AMP="false",
         TRAIN_ARGS="--env.episode_length=3",
+        RECIPE=recipe or "",  # empty: train.sh's default
     )
     assert "Eval policy at step 2" in train.stdout, train.stdout[-3000:]
     assert "Eval policy at step 2" in Path(f"{run}.log").read_text()  # the log the report reads
     ckpt = run / "checkpoints" / "last" / "pretrained_model"
     train_config = json.loads((ckpt / "train_config.json").read_text())
     assert train_config["env"]["type"] == env_type and train_config["policy"]["use_amp"] is False
+    expected = RECIPES[recipe or "paper"].policy
+    assert {k: train_config["policy"][k] for k in expected} == {k: float(v) for k, v in expected.items()}
+    assert train_config["policy"]["optimizer_lr"] == (1e-3 if recipe else PocketDP3Config().optimizer_lr)
     if "accelerator" in train_config:  # LeRobot 0.7: trained in float32 as asked
         assert train_config["accelerator"]["mixed_precision"] == "no"
 

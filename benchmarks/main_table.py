@@ -1,0 +1,166 @@
+"""The paper's main table rerun with the CPU recipe: PocketDP3-base on the ten tasks, PocketDP3-tiny on the three
+Adroit ones, 3 training seeds each, at the recipe search's budget of training samples.
+
+    python -m benchmarks.main_table [--seeds 0,1,2] [--max-runs N] [--report-only]
+
+Every run is a run of the recipe search (:func:`benchmarks.recipe.run_one` with the setting the ``cpu`` recipe was
+shipped from, in the same ``--work`` folder), so the search's seed-0 runs of that setting count here and are not
+trained again. A run trains with the stock lerobot-train, evaluates 5 times during training on fresh
+evaluation-stream scenes (SR5, the paper's way, over those 5), then lerobot-eval scores its final weights on
+``--final-episodes`` evaluation-stream episodes (seeds 1000..). Resumable over several sittings: a run's training
+record is written when its training ends and ``final_eval.json`` when its lerobot-eval ends; a rerun does only what
+is missing, seed 0 of every task first. Results: ``benchmarks/results/main_table_<tag>.md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from pathlib import Path
+
+from benchmarks._common import base_parser, machine_info, md_table, write_results
+from benchmarks.paper_tables import ADROIT, TASKS, paper
+from benchmarks.recipe import SETTINGS, SHIPPED, run_dir, run_one
+from benchmarks.success import ROOT, evaluate
+
+RECIPE = "cpu"
+EVAL_SEED = 1000  # lerobot-eval's first scene: the evaluation stream, as examples/evaluate.sh
+
+
+def plan(seeds: list[int]) -> list[tuple[str, str, int]]:
+    """(variant, task, seed) of every run, one seed at a time: base on the ten tasks, then tiny on Adroit."""
+    return [(v, t, s) for s in seeds for v, ts in (("base", [t for t, _ in TASKS]), ("tiny", ADROIT)) for t in ts]
+
+
+def load(work: Path, budget: int, seeds: list[int]) -> dict[tuple[str, str, int], dict]:
+    """The finished runs (training record and final evaluation), keyed by (variant, task, seed)."""
+    setting = SETTINGS[SHIPPED[RECIPE]]
+    out = {}
+    for variant, task, seed in plan(seeds):
+        run = run_dir(work, variant, task, setting, seed, budget)
+        if (run / "record.json").exists() and (run / "final_eval.json").exists():
+            out[(variant, task, seed)] = {
+                **json.loads((run / "record.json").read_text()),
+                "final_eval": json.loads((run / "final_eval.json").read_text()),
+            }
+    return out
+
+
+def run(work: Path, variant: str, task: str, seed: int, budget: int, episodes: int, final_episodes: int) -> dict:
+    """Train the run unless its training record exists, then score its final weights; ``final_eval.json`` last."""
+    setting = SETTINGS[SHIPPED[RECIPE]]
+    folder = run_dir(work, variant, task, setting, seed, budget)
+    if (folder / "record.json").exists():
+        record = json.loads((folder / "record.json").read_text())
+    else:
+        record = run_one(work, variant, task, setting, seed, budget, evaluations=5, episodes=episodes)
+    ckpt = folder / "train" / "checkpoints" / "last" / "pretrained_model"
+    overall = evaluate(
+        ckpt, task, final_episodes, EVAL_SEED, folder / "final_eval", folder / "final_eval.log", pixels=False
+    )
+    final = {"success": overall["pc_success"], "n_episodes": overall["n_episodes"], "first_seed": EVAL_SEED}
+    (folder / "final_eval.json").write_text(json.dumps(final, indent=1))
+    return {**record, "final_eval": final}
+
+
+def _cell(values: list[float]) -> str:
+    if not values:
+        return "not run"
+    if len(values) == 1:
+        return f"{values[0]:.1f} (1 seed)"
+    return f"{statistics.mean(values):.1f} ({min(values):.0f}-{max(values):.0f}, {len(values)} seeds)"
+
+
+def report(records: dict[tuple[str, str, int], dict], seeds: list[int]) -> tuple[str, dict]:
+    """One row per task: SR5 and final success of base (and tiny on Adroit) over the seeds that ran, the paper's
+    SR5 beside them; the ten-task averages over the tasks with at least one run."""
+
+    def runs(variant: str, task: str) -> list[dict]:
+        return [records[(variant, task, s)] for s in seeds if (variant, task, s) in records]
+
+    rows, averages = [], {"sr5": [], "final": [], "paper": []}
+    for task, name in TASKS:
+        base = runs("base", task)
+        sr5 = [r["sr5"] for r in base if r["sr5"] is not None]
+        final = [r["final_eval"]["success"] for r in base]
+        if sr5:
+            averages["sr5"].append(statistics.mean(sr5))
+            averages["final"].append(statistics.mean(final))
+            averages["paper"].append(paper("PocketDP3-base", task))
+        tiny = runs("tiny", task)
+        rows.append(
+            [
+                name,
+                _cell(sr5),
+                _cell(final),
+                f"{paper('PocketDP3-base', task):.1f}",
+                _cell([r["sr5"] for r in tiny if r["sr5"] is not None]) if task in ADROIT else "-",
+                _cell([r["final_eval"]["success"] for r in tiny]) if task in ADROIT else "-",
+                f"{paper('PocketDP3-tiny', task):.1f}",
+            ]
+        )
+    n = len(averages["sr5"])
+    rows.append(
+        [
+            f"**average ({n} of {len(TASKS)} tasks)**",
+            f"{statistics.mean(averages['sr5']):.1f}" if n else "-",
+            f"{statistics.mean(averages['final']):.1f}" if n else "-",
+            f"{statistics.mean(averages['paper']):.1f}" if n else "-",
+            "",
+            "",
+            "",
+        ]
+    )
+    headers = [
+        "task",
+        "base SR5 (fresh scenes, 5 evaluations)",
+        "base final weights (lerobot-eval)",
+        "paper base SR5",
+        "tiny SR5",
+        "tiny final weights",
+        "paper tiny SR5",
+    ]
+    body = f"{len(records)} of {len(plan(seeds))} planned runs done.\n\n" + md_table(headers, rows)
+    data = {"runs": [{**records[k], "key": list(k)} for k in sorted(records)], "ten_task_average": averages}
+    return body, data
+
+
+def main() -> None:
+    p = base_parser(__doc__.splitlines()[0])
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--budget-samples", type=int, default=200_000, help="training samples per run (steps x batch)")
+    p.add_argument("--episodes", type=int, default=20, help="episodes of each evaluation during training")
+    p.add_argument("--final-episodes", type=int, default=50, help="lerobot-eval episodes of the final weights")
+    p.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (one sitting)")
+    p.add_argument("--work", type=Path, default=ROOT / "outputs" / "recipe")
+    p.add_argument("--report-only", action="store_true", help="train nothing: table the runs in --work")
+    args = p.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    records = load(args.work, args.budget_samples, seeds)
+    new = 0
+    for key in plan(seeds):
+        if args.report_only or key in records:
+            continue
+        if args.max_runs is not None and new >= args.max_runs:
+            break
+        variant, task, seed = key
+        print(f"run {len(records) + 1} of {len(plan(seeds))}: PocketDP3-{variant}, {task}, seed {seed}", flush=True)
+        records[key] = run(args.work, variant, task, seed, args.budget_samples, args.episodes, args.final_episodes)
+        new += 1
+    setting = SETTINGS[SHIPPED[RECIPE]]
+    header = (
+        f"The `{RECIPE}` recipe ({setting.batch_size} per batch, {' '.join(setting.flags)}), "
+        f"{args.budget_samples:,} training samples per run ({setting.steps(args.budget_samples)} steps), 10 demos "
+        f"(demo-stream scenes), training seeds {args.seeds}. SR5: mean of the 5 best of 5 evaluations during "
+        f"training, each on {args.episodes} fresh evaluation-stream scenes; final weights: lerobot-eval on "
+        f"{args.final_episodes} evaluation-stream scenes from seed {EVAL_SEED}. Cells: mean over the seeds that ran "
+        "(their range). The paper: 3000 epochs, 3 seeds, SR5 over 15 evaluations."
+        + (" Tabled with --report-only." if args.report_only else "")
+        + "\n\n"
+    )
+    body, data = report(records, seeds)
+    write_results(args, "main_table", "Main table with the CPU recipe", header + body, data, machine_info(args.device))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,73 @@
+"""The main-table driver's plan, resumption and table (benchmarks/main_table.py). Its training runs are the recipe
+search's and its final evaluation is benchmarks/success.py's lerobot-eval, both run for real in their own tests;
+here they are replaced by recorders so that the driver's bookkeeping is tested without hours of training."""
+
+import json
+
+import pytest
+
+from benchmarks import main_table
+from benchmarks.paper_tables import ADROIT, TASKS
+from benchmarks.recipe import SETTINGS, SHIPPED, run_dir
+
+SETTING = SETTINGS[SHIPPED["cpu"]]
+
+
+def _write(work, variant, task, seed, sr5, final, final_eval=True):
+    run = run_dir(work, variant, task, SETTING, seed, 200_000)
+    (run / "train" / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+    record = {"setting": SETTING.name, "task": task, "seed": seed, "variant": variant, "sr5": sr5, "final": sr5}
+    (run / "record.json").write_text(json.dumps(record))
+    if final_eval:
+        (run / "final_eval.json").write_text(json.dumps({"success": final, "n_episodes": 50, "first_seed": 1000}))
+    return run
+
+
+def test_the_plan_runs_seed_0_of_every_task_first_then_the_other_seeds():
+    runs = main_table.plan([0, 1, 2])
+    assert len(runs) == 3 * (len(TASKS) + len(ADROIT)) == 39
+    assert runs[: len(TASKS)] == [("base", t, 0) for t, _ in TASKS]
+    assert runs[len(TASKS) : len(TASKS) + 3] == [("tiny", t, 0) for t in ADROIT]
+    assert {s for _, _, s in runs[13:26]} == {1}
+    assert len(set(runs)) == len(runs)
+
+
+def test_a_run_is_done_only_with_its_final_evaluation(tmp_path):
+    _write(tmp_path, "base", "adroit-door", 0, 90.0, 94.0)
+    _write(tmp_path, "base", "assembly-v3", 0, 80.0, 0.0, final_eval=False)  # stopped during lerobot-eval
+    assert sorted(main_table.load(tmp_path, 200_000, [0])) == [("base", "adroit-door", 0)]
+
+
+def test_a_trained_run_is_not_trained_again(tmp_path, monkeypatch):
+    run = _write(tmp_path, "base", "assembly-v3", 0, 80.0, 0.0, final_eval=False)
+    calls = []
+    monkeypatch.setattr(main_table, "run_one", lambda *a, **k: calls.append("train") or {})
+
+    def fake_eval(ckpt, task, episodes, seed, out, log, pixels):
+        calls.append((ckpt, task, episodes, seed, pixels))
+        return {"pc_success": 86.0, "n_episodes": episodes}
+
+    monkeypatch.setattr(main_table, "evaluate", fake_eval)
+    record = main_table.run(tmp_path, "base", "assembly-v3", 0, 200_000, episodes=20, final_episodes=50)
+    assert calls == [(run / "train" / "checkpoints" / "last" / "pretrained_model", "assembly-v3", 50, 1000, False)]
+    assert record["sr5"] == 80.0 and record["final_eval"]["success"] == 86.0
+    assert json.loads((run / "final_eval.json").read_text())["n_episodes"] == 50
+
+
+def test_the_table_averages_over_seeds_and_counts_the_tasks_done(tmp_path):
+    _write(tmp_path, "base", "adroit-door", 0, 90.0, 94.0)
+    _write(tmp_path, "base", "adroit-door", 1, 70.0, 80.0)
+    _write(tmp_path, "base", "push-v3", 0, 50.0, 40.0)
+    _write(tmp_path, "tiny", "adroit-pen", 0, 30.0, 20.0)
+    records = main_table.load(tmp_path, 200_000, [0, 1, 2])
+    body, data = main_table.report(records, [0, 1, 2])
+    lines = body.splitlines()
+    assert lines[0] == "4 of 39 planned runs done."
+    door = next(line for line in lines if line.startswith("| Door |"))
+    assert "80.0 (70-90, 2 seeds)" in door and "87.0 (80-94, 2 seeds)" in door and "| 54.3 |" in door
+    pen = next(line for line in lines if line.startswith("| Pen |"))
+    assert pen.count("not run") == 2 and "30.0 (1 seed)" in pen and "20.0 (1 seed)" in pen
+    average = next(line for line in lines if "average" in line)
+    # door's mean 80 and push's 50; final 87 and 40; the paper's 54.3 and 83.0 on the same two tasks
+    assert "(2 of 10 tasks)" in average and "| 65.0 | 63.5 | 68.7 |" in average
+    assert data["ten_task_average"]["sr5"] == pytest.approx([80.0, 50.0])
