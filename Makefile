@@ -26,7 +26,7 @@ test: venv
 # evaluation and lerobot-eval (MetaWorld, Adroit, depth).
 OLDEST_VENV ?= .venv-oldest
 OLDEST_LEROBOT ?= lerobot==0.6.1
-CORE_TESTS ?= tests/test_configuration.py tests/test_modeling.py tests/test_processor.py tests/test_compat.py \
+CORE_TESTS ?= tests/test_configuration.py tests/test_recipes.py tests/test_modeling.py tests/test_processor.py tests/test_compat.py \
 	tests/integration/test_train_cli.py tests/envs/test_metaworld.py tests/envs/test_adroit.py \
 	tests/envs/test_metaworld_eval.py tests/envs/test_metaworld_depth.py
 test-oldest:
