@@ -5,9 +5,10 @@ batch 128) and a recipe never changes them: it is only flags on the command line
 loads and runs like any other and its ``config.json`` records the values it used.
 
 * ``paper``: the defaults, for the paper's protocol (3000 epochs) and for comparisons with published numbers;
-* ``cpu``: the winner of the CPU recipe search (``benchmarks/recipe.py``): the settings that reached the highest
-  final success at a fixed budget of 200,000 training samples per run (about a quarter of an hour on a 2-core
-  CPU). Prefer it whenever the training budget is far below the paper's.
+* ``cpu``: the leading setting of the CPU recipe search (``benchmarks/recipe.py``, which compares settings at a fixed
+  budget of training samples per run, about a quarter of an hour each on a 2-core CPU): a ten times larger learning
+  rate with a short warm-up, which learns in fewer samples. Prefer it for budgets far below the paper's, where
+  success during training matters (short runs, early stopping); its standing is in ``benchmarks/results/recipe_*``.
 
 Command line, for shell scripts::
 
@@ -62,7 +63,7 @@ RECIPES: Mapping[str, TrainingRecipe] = MappingProxyType(
                 "cpu",
                 128,
                 {"optimizer_lr": "1e-3", "scheduler_warmup_steps": "100"},
-                "lr 1e-3 with 100 warm-up steps: most success at budgets of ~10^5 training samples",
+                "lr 1e-3 with 100 warm-up steps: learns in fewer samples, for short CPU runs",
             ),
         )
     }
