@@ -9,7 +9,8 @@ trained again. A run trains with the stock lerobot-train, evaluates 5 times duri
 evaluation-stream scenes (SR5, the paper's way, over those 5), then lerobot-eval scores its final weights on
 ``--final-episodes`` evaluation-stream episodes (seeds 1000..). Resumable over several sittings: a run's training
 record is written when its training ends and ``final_eval.json`` when its lerobot-eval ends; a rerun does only what
-is missing, seed 0 of every task first. Results: ``benchmarks/results/main_table_<tag>.md`` and ``.json``.
+is missing, seed 0 of every task first (``--evaluate-only`` trains nothing and scores what is trained). Results:
+``benchmarks/results/main_table_<tag>.md`` and ``.json``.
 """
 
 from __future__ import annotations
@@ -134,20 +135,26 @@ def main() -> None:
     p.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (one sitting)")
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "recipe")
     p.add_argument("--report-only", action="store_true", help="train nothing: table the runs in --work")
+    p.add_argument(
+        "--evaluate-only",
+        action="store_true",
+        help="train nothing: score the final weights of the trained runs that lack it, then table",
+    )
     args = p.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
+    setting = SETTINGS[SHIPPED[RECIPE]]
     records = load(args.work, args.budget_samples, seeds)
     new = 0
     for key in plan(seeds):
-        if args.report_only or key in records:
+        variant, task, seed = key
+        trained = (run_dir(args.work, variant, task, setting, seed, args.budget_samples) / "record.json").exists()
+        if args.report_only or key in records or (args.evaluate_only and not trained):
             continue
         if args.max_runs is not None and new >= args.max_runs:
             break
-        variant, task, seed = key
         print(f"run {len(records) + 1} of {len(plan(seeds))}: PocketDP3-{variant}, {task}, seed {seed}", flush=True)
         records[key] = run(args.work, variant, task, seed, args.budget_samples, args.episodes, args.final_episodes)
         new += 1
-    setting = SETTINGS[SHIPPED[RECIPE]]
     header = (
         f"The `{RECIPE}` recipe ({setting.batch_size} per batch, {' '.join(setting.flags)}), "
         f"{args.budget_samples:,} training samples per run ({setting.steps(args.budget_samples)} steps), 10 demos "
@@ -156,6 +163,7 @@ def main() -> None:
         f"{args.final_episodes} evaluation-stream scenes from seed {EVAL_SEED}. Cells: mean over the seeds that ran "
         "(their range). The paper: 3000 epochs, 3 seeds, SR5 over 15 evaluations."
         + (" Tabled with --report-only." if args.report_only else "")
+        + (" Runs without training were left out (--evaluate-only)." if args.evaluate_only else "")
         + "\n\n"
     )
     body, data = report(records, seeds)

@@ -71,3 +71,24 @@ def test_the_table_averages_over_seeds_and_counts_the_tasks_done(tmp_path):
     # door's mean 80 and push's 50; final 87 and 40; the paper's 54.3 and 83.0 on the same two tasks
     assert "(2 of 10 tasks)" in average and "| 65.0 | 63.5 | 68.7 |" in average
     assert data["ten_task_average"]["sr5"] == pytest.approx([80.0, 50.0])
+
+
+def test_evaluate_only_scores_the_trained_runs_and_trains_nothing(tmp_path, monkeypatch):
+    _write(tmp_path, "base", "adroit-door", 0, 90.0, 94.0)  # done
+    assembly = _write(tmp_path, "base", "assembly-v3", 0, 70.0, 0.0, final_eval=False)  # trained, not scored
+    monkeypatch.setattr(main_table, "run_one", lambda *a, **k: pytest.fail("--evaluate-only trained a run"))
+    scored = []
+
+    def fake_eval(ckpt, task, episodes, seed, out, log, pixels):
+        scored.append(task)
+        return {"pc_success": 88.0, "n_episodes": episodes}
+
+    monkeypatch.setattr(main_table, "evaluate", fake_eval)
+    out = tmp_path / "results"
+    argv = ["main_table", "--seeds", "0", "--work", str(tmp_path), "--out", str(out), "--evaluate-only"]
+    monkeypatch.setattr("sys.argv", argv)
+    main_table.main()
+    assert scored == ["assembly-v3"]
+    assert json.loads((assembly / "final_eval.json").read_text())["success"] == 88.0
+    table = (out / "main_table_cpu.md").read_text()
+    assert "2 of 13 planned runs done." in table and "Runs without training were left out" in table
