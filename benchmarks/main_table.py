@@ -25,6 +25,7 @@ from benchmarks.recipe import SETTINGS, SHIPPED, run_dir, run_one
 from benchmarks.success import ROOT, evaluate
 
 RECIPE = "cpu"
+EVALUATIONS = 5  # during training: SR5 over all of them
 EVAL_SEED = 1000  # lerobot-eval's first scene: the evaluation stream, as examples/evaluate.sh
 
 
@@ -54,7 +55,7 @@ def run(work: Path, variant: str, task: str, seed: int, budget: int, episodes: i
     if (folder / "record.json").exists():
         record = json.loads((folder / "record.json").read_text())
     else:
-        record = run_one(work, variant, task, setting, seed, budget, evaluations=5, episodes=episodes)
+        record = run_one(work, variant, task, setting, seed, budget, evaluations=EVALUATIONS, episodes=episodes)
     ckpt = folder / "train" / "checkpoints" / "last" / "pretrained_model"
     overall = evaluate(
         ckpt, task, final_episodes, EVAL_SEED, folder / "final_eval", folder / "final_eval.log", pixels=False
@@ -155,11 +156,12 @@ def main() -> None:
         print(f"run {len(records) + 1} of {len(plan(seeds))}: PocketDP3-{variant}, {task}, seed {seed}", flush=True)
         records[key] = run(args.work, variant, task, seed, args.budget_samples, args.episodes, args.final_episodes)
         new += 1
+    _, steps = setting.schedule(args.budget_samples, EVALUATIONS)
     header = (
         f"The `{RECIPE}` recipe ({setting.batch_size} per batch, {' '.join(setting.flags)}), "
-        f"{args.budget_samples:,} training samples per run ({setting.steps(args.budget_samples)} steps), 10 demos "
-        f"(demo-stream scenes), training seeds {args.seeds}. SR5: mean of the 5 best of 5 evaluations during "
-        f"training, each on {args.episodes} fresh evaluation-stream scenes; final weights: lerobot-eval on "
+        f"{args.budget_samples:,} training samples per run ({steps} steps), 10 demos (demo-stream scenes), "
+        f"training seeds {args.seeds}. SR5: mean of the 5 best of {EVALUATIONS} evaluations during training, each "
+        f"on {args.episodes} fresh evaluation-stream scenes; final weights: lerobot-eval on "
         f"{args.final_episodes} evaluation-stream scenes from seed {EVAL_SEED}. Cells: mean over the seeds that ran "
         "(their range). The paper: 3000 epochs, 3 seeds, SR5 over 15 evaluations."
         + (" Tabled with --report-only." if args.report_only else "")

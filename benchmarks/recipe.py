@@ -47,6 +47,12 @@ class Setting:
         """Optimizer steps of a run of ``budget_samples`` training samples (at least one)."""
         return max(budget_samples // self.batch_size, 1)
 
+    def schedule(self, budget_samples: int, evaluations: int) -> tuple[int, int]:
+        """(evaluation period, steps) of a run: the steps a multiple of the period, so that the last evaluation is
+        at the last step (the final weights), at most ``evaluations - 1`` steps short of the budget."""
+        period = max(self.steps(budget_samples) // evaluations, 1)
+        return period, period * evaluations
+
 
 SETTINGS: dict[str, Setting] = {
     s.name: s
@@ -116,10 +122,7 @@ def run_one(
     run = run_dir(work, variant, task, setting, seed, budget)
     shutil.rmtree(run, ignore_errors=True)
     data = collect(task, work, images=False)
-    # The last evaluation is at the last step (the final weights): the steps are a multiple of the evaluation period,
-    # at most evaluations - 1 steps short of the budget.
-    eval_freq = max(setting.steps(budget) // evaluations, 1)
-    steps = eval_freq * evaluations
+    eval_freq, steps = setting.schedule(budget, evaluations)
     t0 = time.time()
     train(
         variant,

@@ -75,3 +75,8 @@ def test_records_are_found_again_and_the_report_counts_what_is_done(tmp_path):
     assert next(line for line in body.splitlines() if line.startswith("| paper |")).count("not run") == 2
     assert len(data["runs"]) == 2
     assert "| lr1e-3 | assembly-v3 | 0 | 20 | 10: 0, 20: 70 |" in body
+
+
+@pytest.mark.parametrize(("batch", "period", "steps"), [(64, 625, 3125), (128, 312, 1560), (256, 156, 780)])
+def test_a_runs_last_evaluation_is_at_its_last_step(batch, period, steps):
+    assert recipe.Setting("x", batch, (), "").schedule(200_000, evaluations=5) == (period, steps)
