@@ -21,10 +21,11 @@ from pathlib import Path
 
 from benchmarks._common import base_parser, machine_info, md_table, write_results
 from benchmarks.paper_tables import ADROIT, TASKS, paper
-from benchmarks.recipe import SETTINGS, SHIPPED, run_dir, run_one
-from benchmarks.success import ROOT, evaluate
+from benchmarks.recipe import SETTINGS, SHIPPED, add_run_arguments, run_dir, run_one
+from benchmarks.success import evaluate
 
 RECIPE = "cpu"
+SETTING = SETTINGS[SHIPPED[RECIPE]]  # the search's setting the recipe was shipped from: its runs count here
 EVALUATIONS = 5  # during training: SR5 over all of them
 EVAL_SEED = 1000  # lerobot-eval's first scene: the evaluation stream, as examples/evaluate.sh
 
@@ -36,10 +37,9 @@ def plan(seeds: list[int]) -> list[tuple[str, str, int]]:
 
 def load(work: Path, budget: int, seeds: list[int]) -> dict[tuple[str, str, int], dict]:
     """The finished runs (training record and final evaluation), keyed by (variant, task, seed)."""
-    setting = SETTINGS[SHIPPED[RECIPE]]
     out = {}
     for variant, task, seed in plan(seeds):
-        run = run_dir(work, variant, task, setting, seed, budget)
+        run = run_dir(work, variant, task, SETTING, seed, budget)
         if (run / "record.json").exists() and (run / "final_eval.json").exists():
             out[(variant, task, seed)] = {
                 **json.loads((run / "record.json").read_text()),
@@ -50,12 +50,11 @@ def load(work: Path, budget: int, seeds: list[int]) -> dict[tuple[str, str, int]
 
 def run(work: Path, variant: str, task: str, seed: int, budget: int, episodes: int, final_episodes: int) -> dict:
     """Train the run unless its training record exists, then score its final weights; ``final_eval.json`` last."""
-    setting = SETTINGS[SHIPPED[RECIPE]]
-    folder = run_dir(work, variant, task, setting, seed, budget)
+    folder = run_dir(work, variant, task, SETTING, seed, budget)
     if (folder / "record.json").exists():
         record = json.loads((folder / "record.json").read_text())
     else:
-        record = run_one(work, variant, task, setting, seed, budget, evaluations=EVALUATIONS, episodes=episodes)
+        record = run_one(work, variant, task, SETTING, seed, budget, evaluations=EVALUATIONS, episodes=episodes)
     ckpt = folder / "train" / "checkpoints" / "last" / "pretrained_model"
     overall = evaluate(
         ckpt, task, final_episodes, EVAL_SEED, folder / "final_eval", folder / "final_eval.log", pixels=False
@@ -130,12 +129,8 @@ def report(records: dict[tuple[str, str, int], dict], seeds: list[int]) -> tuple
 def main() -> None:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--budget-samples", type=int, default=200_000, help="training samples per run (steps x batch)")
-    p.add_argument("--episodes", type=int, default=20, help="episodes of each evaluation during training")
+    add_run_arguments(p)
     p.add_argument("--final-episodes", type=int, default=50, help="lerobot-eval episodes of the final weights")
-    p.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (one sitting)")
-    p.add_argument("--work", type=Path, default=ROOT / "outputs" / "recipe")
-    p.add_argument("--report-only", action="store_true", help="train nothing: table the runs in --work")
     p.add_argument(
         "--evaluate-only",
         action="store_true",
@@ -143,12 +138,11 @@ def main() -> None:
     )
     args = p.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
-    setting = SETTINGS[SHIPPED[RECIPE]]
     records = load(args.work, args.budget_samples, seeds)
     new = 0
     for key in plan(seeds):
         variant, task, seed = key
-        trained = (run_dir(args.work, variant, task, setting, seed, args.budget_samples) / "record.json").exists()
+        trained = (run_dir(args.work, variant, task, SETTING, seed, args.budget_samples) / "record.json").exists()
         if args.report_only or key in records or (args.evaluate_only and not trained):
             continue
         if args.max_runs is not None and new >= args.max_runs:
@@ -156,9 +150,9 @@ def main() -> None:
         print(f"run {len(records) + 1} of {len(plan(seeds))}: PocketDP3-{variant}, {task}, seed {seed}", flush=True)
         records[key] = run(args.work, variant, task, seed, args.budget_samples, args.episodes, args.final_episodes)
         new += 1
-    _, steps = setting.schedule(args.budget_samples, EVALUATIONS)
+    _, steps = SETTING.schedule(args.budget_samples, EVALUATIONS)
     header = (
-        f"The `{RECIPE}` recipe ({setting.batch_size} per batch, {' '.join(setting.flags)}), "
+        f"The `{RECIPE}` recipe ({SETTING.batch_size} per batch, {' '.join(SETTING.flags)}), "
         f"{args.budget_samples:,} training samples per run ({steps} steps), 10 demos (demo-stream scenes), "
         f"training seeds {args.seeds}. SR5: mean of the 5 best of {EVALUATIONS} evaluations during training, each "
         f"on {args.episodes} fresh evaluation-stream scenes; final weights: lerobot-eval on "

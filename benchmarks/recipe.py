@@ -20,6 +20,7 @@ which are missing. Results: ``benchmarks/results/recipe_<tag>.md`` and ``.json``
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
 import statistics
@@ -196,18 +197,23 @@ def report(records: dict[tuple[str, str, int], dict], tasks: list[str], planned:
     return body, {"runs": [records[k] for k in sorted(records)]}
 
 
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of the drivers that run this search's runs (this one and ``benchmarks.main_table``)."""
+    p.add_argument("--budget-samples", type=int, default=200_000, help="training samples per run (steps x batch)")
+    p.add_argument("--episodes", type=int, default=20, help="episodes of each evaluation during training")
+    p.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (one sitting)")
+    p.add_argument("--work", type=Path, default=ROOT / "outputs" / "recipe", help="the runs, shared by the drivers")
+    p.add_argument("--report-only", action="store_true", help="train nothing: table the runs in --work")
+
+
 def main() -> None:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--phase", choices=["screen", "confirm"], default="screen")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     p.add_argument("--settings", default=",".join(SETTINGS), help="which settings (default: all)")
     p.add_argument("--variant", choices=["tiny", "base"], default="base")
-    p.add_argument("--budget-samples", type=int, default=200_000, help="training samples per run (steps x batch)")
     p.add_argument("--evaluations", type=int, default=5, help="evaluations during training (SR5 needs >= 5)")
-    p.add_argument("--episodes", type=int, default=20, help="episodes per evaluation")
-    p.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (one sitting)")
-    p.add_argument("--work", type=Path, default=ROOT / "outputs" / "recipe")
-    p.add_argument("--report-only", action="store_true", help="train nothing: table the runs in --work")
+    add_run_arguments(p)
     args = p.parse_args()
     tasks = args.tasks.split(",")
     unknown = [s for s in args.settings.split(",") if s not in SETTINGS]

@@ -40,7 +40,7 @@ def test_a_shipped_recipe_is_the_search_setting_it_came_from(name, setting):
     assert RECIPES[name].batch_size == search.SETTINGS[setting].batch_size
 
 
-def test_the_cpu_recipe_learns_faster_than_the_paper():
+def test_the_cpu_recipe_raises_the_learning_rate_and_shortens_the_warm_up():
     cpu = RECIPES["cpu"].policy
     assert float(cpu["optimizer_lr"]) > PocketDP3Config().optimizer_lr
     assert int(cpu["scheduler_warmup_steps"]) < PocketDP3Config().scheduler_warmup_steps

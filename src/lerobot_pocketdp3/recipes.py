@@ -32,7 +32,7 @@ class TrainingRecipe:
     """One named recipe.
 
     Args:
-        name: What ``--recipe`` / ``RECIPE=`` calls it.
+        name: What the command line and the examples' ``RECIPE=`` call it.
         batch_size: lerobot-train's ``--batch_size`` it was chosen at.
         policy: ``PocketDP3Config`` field -> value, passed as ``--policy.<field>=<value>``; every key must be a
             field of the config (checked by the tests, so a recipe can never set a key that does nothing).
