@@ -13,14 +13,16 @@ script does with `--episodes 5000 --device cuda`.
         --run door=outputs/runs/door/checkpoints/last/pretrained_model --run hammer=... --run pen=... \
         --nfe 1,2,5,10 --ddim-variants textbook,legacy --episodes 200 --tag adroit
 
-Resumable: a finished cell (its lerobot-eval output and ``cell.json`` under ``--work``) is reused when the same
-checkpoint, env, episodes and seed ask for it again, so an interrupted study goes on where it stopped.
+Resumable: a finished cell (its lerobot-eval output and ``cell.json`` under ``--work``) is reused whenever the same
+checkpoint, env, task, NFE, variant, episodes, seed and device ask for it again, whatever the ``--tag`` and whichever
+other tasks share the call, so an interrupted study goes on where it stopped and per-task studies merge into one.
 
 Results: benchmarks/results/nfe_<tag>.md and .json.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -66,6 +68,13 @@ def successes_of(eval_info: dict) -> tuple[int, int]:
 DDIM_VARIANTS = ("textbook", "legacy")
 
 
+def cell_dir(work: Path, asked: dict) -> Path:
+    """The folder of one cell under `work`: readable path parts, then a digest of everything the cell was asked with,
+    so the same question always finds the same folder and a different one never does."""
+    digest = hashlib.sha256(json.dumps(asked, sort_keys=True).encode()).hexdigest()[:12]
+    return work / asked["task"] / asked["ddim_variant"] / f"nfe{asked['nfe']}" / digest
+
+
 def evaluate(
     ckpt: Path,
     env_type: str,
@@ -75,15 +84,16 @@ def evaluate(
     batch_size: int,
     seed: int,
     device: str,
-    out: Path,
+    work: Path,
     ddim_variant: str = "textbook",
 ) -> dict:
     """One stock lerobot-eval run; returns {successes, episodes, rate, ci_low, ci_high, seconds}.
 
-    A cell finished before with the same arguments (``out / "cell.json"``) is returned without running again.
+    The run lives in :func:`cell_dir` under `work`; a cell finished before with the same arguments (its
+    ``cell.json``) is returned without running again.
     """
     asked = {
-        "checkpoint": str(ckpt),
+        "checkpoint": str(Path(ckpt).resolve()),
         "env_type": env_type,
         "task": task,
         "nfe": nfe,
@@ -92,6 +102,7 @@ def evaluate(
         "device": device,
         "ddim_variant": ddim_variant,
     }
+    out = cell_dir(work, asked)
     done = out / "cell.json"
     if done.is_file():
         cell = json.loads(done.read_text())
@@ -241,7 +252,6 @@ def main() -> None:
     for task, ckpt in runs.items():
         for k in nfes:
             for v in variants:
-                out = args.work / (args.tag or args.device) / task / v / f"nfe{k}"
                 r = evaluate(
                     ckpt,
                     args.env_type,
@@ -251,11 +261,14 @@ def main() -> None:
                     min(args.batch_size, args.episodes),
                     args.start_seed,
                     args.device,
-                    out,
+                    args.work,
                     v,
                 )
                 results[task][v][k] = {**r, "checkpoint": str(ckpt)}
-                print(f"{task} {v} NFE {k}: {r['successes']}/{r['episodes']} in {r['seconds']:.0f} s", flush=True)
+                print(
+                    f"{task} {v} NFE {k}: {r['successes']}/{r['episodes']} (lerobot-eval took {r['seconds']:.0f} s)",
+                    flush=True,
+                )
                 write()
 
 

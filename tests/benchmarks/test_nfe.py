@@ -41,15 +41,17 @@ def test_successes_from_eval_info_and_table_with_paper_column():
     assert lines[3] == "| 2 | 35.0% [18.0, 57.0] | 40.0% [20.0, 60.0] | 37.4 | 35.0% | 40.0% |"
 
 
-def test_a_finished_cell_is_reused_and_a_changed_one_reruns(tmp_path, monkeypatch):
-    """Resumable: the lerobot-eval subprocess is replaced by a recorder that writes what lerobot-eval writes."""
+def _fake_lerobot_eval(monkeypatch, calls):
+    """The lerobot-eval subprocess replaced by a recorder that writes what lerobot-eval writes (2 of 4 succeed)."""
     import subprocess
 
     from benchmarks import nfe
 
-    calls = []
+    real_run = subprocess.run
 
-    def fake_run(cmd, stdout, stderr, env, cwd):
+    def fake_run(cmd, **kwargs):
+        if not str(cmd[0]).endswith("lerobot-eval"):
+            return real_run(cmd, **kwargs)  # the results header's git and machine queries
         calls.append(cmd)
         out = Path(next(c for c in cmd if c.startswith("--output_dir=")).split("=", 1)[1])
         out.mkdir(parents=True, exist_ok=True)
@@ -57,13 +59,52 @@ def test_a_finished_cell_is_reused_and_a_changed_one_reruns(tmp_path, monkeypatc
         return subprocess.CompletedProcess(cmd, 0)
 
     monkeypatch.setattr(nfe.subprocess, "run", fake_run)
-    ckpt, out = tmp_path / "ckpt", tmp_path / "cell"
-    first = nfe.evaluate(ckpt, "adroit_pointcloud", "door", 5, 4, 4, 100, "cpu", out, "legacy")
+
+
+def test_a_finished_cell_is_reused_and_a_changed_one_reruns(tmp_path, monkeypatch):
+    from benchmarks import nfe
+
+    calls = []
+    _fake_lerobot_eval(monkeypatch, calls)
+    ckpt, work = tmp_path / "ckpt", tmp_path / "cells"
+    first = nfe.evaluate(ckpt, "adroit_pointcloud", "door", 5, 4, 4, 100, "cpu", work, "legacy")
     assert first["successes"] == 2 and "--policy.ddim_variant=legacy" in calls[0]
-    assert nfe.evaluate(ckpt, "adroit_pointcloud", "door", 5, 4, 4, 100, "cpu", out, "legacy") == first
+    assert nfe.evaluate(ckpt, "adroit_pointcloud", "door", 5, 4, 4, 100, "cpu", work, "legacy") == first
     assert len(calls) == 1  # reused
-    nfe.evaluate(ckpt, "adroit_pointcloud", "door", 5, 4, 4, 100, "cpu", out, "textbook")
+    nfe.evaluate(ckpt, "adroit_pointcloud", "door", 5, 4, 4, 100, "cpu", work, "textbook")
     assert len(calls) == 2 and "--policy.ddim_variant=textbook" in calls[1]
+    nfe.evaluate(ckpt, "adroit_pointcloud", "door", 5, 4, 4, 101, "cpu", work, "textbook")
+    assert len(calls) == 3  # another seed is another cell
+
+
+def test_per_task_studies_merge_into_one_under_another_tag(tmp_path, monkeypatch):
+    """Cells are found by what they were asked, not by the tag or the other tasks of the call."""
+    import sys
+
+    from benchmarks import nfe
+
+    calls = []
+    _fake_lerobot_eval(monkeypatch, calls)
+    runs = {}
+    for task in ("door", "pen"):
+        runs[task] = tmp_path / task
+        runs[task].mkdir()
+        (runs[task] / "config.json").write_text("{}")
+
+    def study(tag, *tasks):
+        argv = ["nfe", "--nfe", "1,2", "--ddim-variants", "textbook", "--episodes", "4", "--tag", tag]
+        argv += ["--out", str(tmp_path / "results"), "--work", str(tmp_path / "cells")]
+        argv += [a for t in tasks for a in ("--run", f"{t}={runs[t]}")]
+        monkeypatch.setattr(sys, "argv", argv)
+        nfe.main()
+
+    study("door_only", "door")
+    study("pen_only", "pen")
+    assert len(calls) == 4
+    study("both", "door", "pen")
+    assert len(calls) == 4  # nothing measured again
+    merged = json.loads(next((tmp_path / "results").glob("nfe*both*.json")).read_text())["results"]
+    assert sorted(merged) == ["door", "pen"] and all(merged[t]["textbook"]["2"]["successes"] == 2 for t in merged)
 
 
 def test_parse_runs_needs_a_checkpoint_dir(tmp_path):
