@@ -9,9 +9,15 @@ success of its final weights (the last evaluation). A setting is a named set of 
 
 The search runs in two phases over the tasks (default Adroit door, MetaWorld assembly-v3 and push-v3):
 
-* ``--phase screen``: every setting with seed 0;
+* ``--phase screen``: every setting of ``--settings`` with seed 0;
 * ``--phase confirm``: the two settings with the best mean final success over the tasks in the screen, with seeds
   1 and 2 (the screen's seed 0 counts as the third).
+
+The default ``--settings`` (:data:`DEFAULT_SCREEN`) is the learning-rate axis: the paper's defaults, lr 3e-4 and
+lr 1e-3: 9 screen runs and 12 confirm runs of about 16 minutes each on 2 cores. The winner's 6 confirm runs are the
+main table's own (``benchmarks.main_table`` trains the ``cpu`` recipe's seeds in the same folders), so the search by
+itself costs about 4 CPU hours. The batch and EMA settings of
+:data:`SETTINGS` are defined for a longer search and run only when ``--settings`` names them.
 
 It is resumable: each finished run writes ``record.json`` last, a run without one is trained again from the start,
 and ``--report-only`` tables what exists. The report names every setting, how many of the planned runs are done and
@@ -82,6 +88,8 @@ SETTINGS: dict[str, Setting] = {
     )
 }
 
+
+DEFAULT_SCREEN = ("paper", "lr3e-4", "lr1e-3")
 
 # The library's named recipes (lerobot_pocketdp3.recipes) -> the setting of this search each was shipped from.
 SHIPPED = {"paper": "paper", "cpu": "lr1e-3"}
@@ -166,10 +174,15 @@ def _cell(record: dict) -> str:
     return f"{record['final']:.0f} ({sr5})"
 
 
-def report(records: dict[tuple[str, str, int], dict], tasks: list[str], planned: int) -> tuple[str, dict]:
-    """The markdown table (one row per setting: per task final / SR5 per seed, their means) and its data."""
+def report(
+    records: dict[tuple[str, str, int], dict], tasks: list[str], planned: int, settings: list[Setting]
+) -> tuple[str, dict]:
+    """The markdown table (one row per setting searched and per setting with a finished run: per task final / SR5 per
+    seed, their means) and its data."""
     rows = []
     for setting in SETTINGS.values():
+        if setting not in settings and not any(k[0] == setting.name for k in records):
+            continue
         cells, finals = [], []
         for task in tasks:
             runs = [records[k] for k in sorted(records) if k[0] == setting.name and k[1] == task]
@@ -210,7 +223,11 @@ def main() -> None:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--phase", choices=["screen", "confirm"], default="screen")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
-    p.add_argument("--settings", default=",".join(SETTINGS), help="which settings (default: all)")
+    p.add_argument(
+        "--settings",
+        default=",".join(DEFAULT_SCREEN),
+        help=f"which settings (default: {','.join(DEFAULT_SCREEN)}; all: {','.join(SETTINGS)})",
+    )
     p.add_argument("--variant", choices=["tiny", "base"], default="base")
     p.add_argument("--evaluations", type=int, default=5, help="evaluations during training (SR5 needs >= 5)")
     add_run_arguments(p)
@@ -234,7 +251,7 @@ def main() -> None:
         )
         new += 1
     planned = len(settings) * len(tasks) + 2 * len(CONFIRM_SEEDS) * len(tasks)
-    body, data = report(records, tasks, planned)
+    body, data = report(records, tasks, planned, settings)
     header = (
         f"PocketDP3-{args.variant}, {args.budget_samples:,} training samples per run, {args.evaluations} evaluations "
         f"of {args.episodes} fresh evaluation-stream episodes during training (each its own round); final = the "

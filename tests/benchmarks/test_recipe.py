@@ -68,13 +68,17 @@ def test_records_are_found_again_and_the_report_counts_what_is_done(tmp_path):
     recipe.run_dir(tmp_path, "base", TASKS[0], recipe.SETTINGS["paper"], 0, 200_000).mkdir(parents=True)
     records = recipe.load_records(tmp_path, "base", TASKS, 200_000)
     assert sorted(records) == [("lr1e-3", "adroit-door", 0), ("lr1e-3", "assembly-v3", 0)]
-    body, data = recipe.report(records, TASKS, planned=22)
+    settings = [recipe.SETTINGS[n] for n in recipe.DEFAULT_SCREEN]
+    body, data = recipe.report(records, TASKS, planned=22, settings=settings)
     assert body.startswith("2 of 22 planned runs done.")
     row = next(line for line in body.splitlines() if line.startswith("| lr1e-3 |"))
     assert "40 (39)" in row and "70 (69)" in row and "55.0 (2 runs)" in row
     assert next(line for line in body.splitlines() if line.startswith("| paper |")).count("not run") == 2
     assert len(data["runs"]) == 2
     assert "| lr1e-3 | assembly-v3 | 0 | 20 | 10: 0, 20: 70 |" in body
+    assert "| lr1e-3-no-ema |" not in body  # neither searched nor run: no row
+    body, _ = recipe.report(records, TASKS, planned=22, settings=[recipe.SETTINGS["lr1e-3-no-ema"]])
+    assert "| lr1e-3-no-ema |" in body and "| lr1e-3 |" in body and "| paper |" not in body
 
 
 @pytest.mark.parametrize(("batch", "period", "steps"), [(64, 625, 3125), (128, 312, 1560), (256, 156, 780)])
