@@ -210,6 +210,40 @@ def report(
     return body, {"runs": [records[k] for k in sorted(records)]}
 
 
+def plot_curves(records: dict[tuple[str, str, int], dict], tasks: list[str], out: Path, title: str) -> Path | None:
+    """Success during training against training samples: one panel per task, one colour per setting, one line per
+    seed. None when no run has finished."""
+    if not records:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [s for s in SETTINGS if any(k[0] == s for k in records)]
+    colours = dict(zip(names, plt.get_cmap("tab10").colors, strict=False))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(3.6 * len(tasks), 3.2), sharey=True, squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for (name, t, seed), r in sorted(records.items()):
+            if t != task:
+                continue
+            xs = [e["step"] * r["batch_size"] / 1000 for e in r["evaluations"]]
+            label = name if seed == min(k[2] for k in records if k[:2] == (name, t)) else None
+            ax.plot(xs, [e["success"] for e in r["evaluations"]], marker="o", ms=3, color=colours[name], label=label)
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("training samples (thousands)", fontsize=8)
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("success during training (%)", fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The options of the drivers that run this search's runs (this one and ``benchmarks.main_table``)."""
     p.add_argument("--budget-samples", type=int, default=200_000, help="training samples per run (steps x batch)")
@@ -259,6 +293,14 @@ def main() -> None:
         + (" Tabled with --report-only from the finished runs in --work." if args.report_only else "")
         + "\n\n"
     )
+    png = plot_curves(
+        records,
+        tasks,
+        args.out / f"recipe_{args.tag or args.device}.png",
+        f"PocketDP3-{args.variant}, {args.budget_samples:,} samples a run, {args.episodes} fresh scenes an evaluation",
+    )
+    if png is not None:
+        body += f"\n\nLearning curves: `{png.relative_to(ROOT) if png.is_relative_to(ROOT) else png}`."
     write_results(args, "recipe", "CPU recipe search", header + body, data, machine_info(args.device))
 
 

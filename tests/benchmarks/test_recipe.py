@@ -21,6 +21,7 @@ def _record(setting: str, task: str, seed: int, final: float) -> dict:
         "final": final,
         "sr5": final - 1,
         "steps": 20,
+        "batch_size": 128,
         "evaluations": evaluations,
     }
 
@@ -84,3 +85,33 @@ def test_records_are_found_again_and_the_report_counts_what_is_done(tmp_path):
 @pytest.mark.parametrize(("batch", "period", "steps"), [(64, 625, 3125), (128, 312, 1560), (256, 156, 780)])
 def test_a_runs_last_evaluation_is_at_its_last_step(batch, period, steps):
     assert recipe.Setting("x", batch, (), "").schedule(200_000, evaluations=5) == (period, steps)
+
+
+def test_the_learning_curves_picture_has_a_panel_per_task_and_a_line_per_run(tmp_path, monkeypatch):
+    records = {
+        (name, task, seed): _record(name, task, seed, final)
+        for name, seed, final in (("paper", 0, 40.0), ("lr1e-3", 0, 70.0), ("lr1e-3", 1, 60.0))
+        for task in TASKS
+    }
+    assert recipe.plot_curves({}, TASKS, tmp_path / "none.png", "t") is None
+    png = recipe.plot_curves(records, TASKS, tmp_path / "curves.png", "t")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    import matplotlib.pyplot as plt
+
+    drawn = []
+    real_subplots = plt.subplots
+
+    def spy(*args, **kwargs):
+        fig, axes = real_subplots(*args, **kwargs)
+        drawn.append(axes)
+        return fig, axes
+
+    monkeypatch.setattr(plt, "subplots", spy)
+    recipe.plot_curves(records, TASKS, tmp_path / "again.png", "t")
+    panels = drawn[0][0]
+    assert len(panels) == len(TASKS)
+    for ax in panels:
+        assert len(ax.lines) == 3  # paper seed 0, lr1e-3 seeds 0 and 1
+        assert sorted(t.get_text() for t in ax.get_legend().get_texts()) == ["lr1e-3", "paper"]  # a setting once
+        assert list(ax.lines[0].get_xdata()) == [1.28, 2.56]  # steps x batch 128, in thousands
