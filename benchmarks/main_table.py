@@ -22,7 +22,7 @@ from pathlib import Path
 from benchmarks._common import base_parser, machine_info, md_table, write_results
 from benchmarks.paper_tables import ADROIT, TASKS, paper
 from benchmarks.recipe import SETTINGS, SHIPPED, add_run_arguments, run_dir, run_one
-from benchmarks.success import evaluate
+from benchmarks.success import ROOT, evaluate
 
 RECIPE = "cpu"
 SETTING = SETTINGS[SHIPPED[RECIPE]]  # the search's setting the recipe was shipped from: its runs count here
@@ -77,7 +77,7 @@ def report(records: dict[tuple[str, str, int], dict], seeds: list[int]) -> tuple
     SR5 beside them; the ten-task averages over the tasks with at least one run."""
 
     def runs(variant: str, task: str) -> list[dict]:
-        return [records[(variant, task, s)] for s in seeds if (variant, task, s) in records]
+        return _runs(records, variant, task, seeds)
 
     rows, averages = [], {"sr5": [], "final": [], "paper": []}
     for task, name in TASKS:
@@ -126,6 +126,63 @@ def report(records: dict[tuple[str, str, int], dict], seeds: list[int]) -> tuple
     return body, data
 
 
+def plot(records: dict[tuple[str, str, int], dict], seeds: list[int], out: Path, title: str) -> Path | None:
+    """Per task, PocketDP3-base: the paper's SR5, ours (SR5 and final weights, mean over the seeds that ran, a dot
+    per seed). None when no run has finished."""
+    if not records:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(11, 4.2))
+    width = 0.27
+    series = [
+        ("paper SR5 (3000 epochs)", lambda task: [paper("PocketDP3-base", task)], "#9ecae1"),
+        (
+            "ours SR5 (fresh scenes)",
+            lambda task: [r["sr5"] for r in _runs(records, "base", task, seeds) if r["sr5"] is not None],
+            "#08519c",
+        ),
+        (
+            "ours final weights (lerobot-eval)",
+            lambda task: [r["final_eval"]["success"] for r in _runs(records, "base", task, seeds)],
+            "#31a354",
+        ),
+    ]
+    for i, (label, values_of, colour) in enumerate(series):
+        xs, means = [], []
+        for j, (task, _) in enumerate(TASKS):
+            values = values_of(task)
+            if not values:
+                continue
+            x = j + (i - 1) * width
+            xs.append(x)
+            means.append(statistics.mean(values))
+            if len(values) > 1:
+                ax.plot([x] * len(values), values, "k.", ms=3)
+        ax.bar(xs, means, width, label=label, color=colour)
+    for j, (task, _) in enumerate(TASKS):
+        if not _runs(records, "base", task, seeds):
+            ax.text(j + width / 2, 2, "not run", ha="center", fontsize=7, rotation=90, color="0.4")
+    ax.set_xticks(range(len(TASKS)), [name for _, name in TASKS], fontsize=8)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=3, frameon=False)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _runs(records: dict[tuple[str, str, int], dict], variant: str, task: str, seeds: list[int]) -> list[dict]:
+    """The finished runs of a variant on a task, in seed order."""
+    return [records[(variant, task, s)] for s in seeds if (variant, task, s) in records]
+
+
 def main() -> None:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--seeds", default="0,1,2")
@@ -163,6 +220,15 @@ def main() -> None:
         + "\n\n"
     )
     body, data = report(records, seeds)
+    png = plot(
+        records,
+        seeds,
+        args.out / f"main_table_{args.tag or args.device}.png",
+        f"PocketDP3-base, the `{RECIPE}` recipe at {args.budget_samples:,} samples a run (seeds {args.seeds}, as many "
+        "as finished), against the paper's 3000 epochs",
+    )
+    if png is not None:
+        body += f"\n\nPicture: `{png.relative_to(ROOT) if png.is_relative_to(ROOT) else png}`."
     write_results(args, "main_table", "Main table with the CPU recipe", header + body, data, machine_info(args.device))
 
 
