@@ -9,8 +9,9 @@ trained again. A run trains with the stock lerobot-train, evaluates 5 times duri
 evaluation-stream scenes (SR5, the paper's way, over those 5), then lerobot-eval scores its final weights on
 ``--final-episodes`` evaluation-stream episodes (seeds 1000..). Resumable over several sittings: a run's training
 record is written when its training ends and ``final_eval.json`` when its lerobot-eval ends; a rerun does only what
-is missing, seed 0 of every task first (``--evaluate-only`` trains nothing and scores what is trained). Results:
-``benchmarks/results/main_table_<tag>.md`` and ``.json``.
+is missing, seed 0 of every task first (``--evaluate-only`` trains nothing and scores what is trained). The results
+file keeps every finished run with its final evaluation, so a sitting on a fresh machine, whose ``--work`` is empty,
+trains only the runs the file lacks. Results: ``benchmarks/results/main_table_<tag>.md`` and ``.json``.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 from benchmarks._common import base_parser, machine_info, md_table, write_results
 from benchmarks.paper_tables import ADROIT, TASKS, paper
-from benchmarks.recipe import SETTINGS, SHIPPED, add_run_arguments, run_dir, run_one
+from benchmarks.recipe import SETTINGS, SHIPPED, add_run_arguments, kept, ledger, other_runs, run_dir, run_one
 from benchmarks.success import ROOT, evaluate
 
 RECIPE = "cpu"
@@ -35,8 +36,10 @@ def plan(seeds: list[int]) -> list[tuple[str, str, int]]:
     return [(v, t, s) for s in seeds for v, ts in (("base", [t for t, _ in TASKS]), ("tiny", ADROIT)) for t in ts]
 
 
-def load(work: Path, budget: int, seeds: list[int]) -> dict[tuple[str, str, int], dict]:
-    """The finished runs (training record and final evaluation), keyed by (variant, task, seed)."""
+def load(work: Path, budget: int, seeds: list[int], rows: list[dict] = ()) -> dict[tuple[str, str, int], dict]:
+    """The finished runs (training record and final evaluation), keyed by (variant, task, seed): from ``work``, else
+    from ``rows`` (the results files' records, :func:`benchmarks.recipe.ledger`) where one holds its final
+    evaluation."""
     out = {}
     for variant, task, seed in plan(seeds):
         run = run_dir(work, variant, task, SETTING, seed, budget)
@@ -45,6 +48,8 @@ def load(work: Path, budget: int, seeds: list[int]) -> dict[tuple[str, str, int]
                 **json.loads((run / "record.json").read_text()),
                 "final_eval": json.loads((run / "final_eval.json").read_text()),
             }
+        elif (record := kept(rows, variant, task, SETTING, seed, budget, needs=("final_eval",))) is not None:
+            out[(variant, task, seed)] = record
     return out
 
 
@@ -195,7 +200,7 @@ def main() -> None:
     )
     args = p.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
-    records = load(args.work, args.budget_samples, seeds)
+    records = load(args.work, args.budget_samples, seeds, ledger(args.out, args.tag or args.device))
     new = 0
     for key in plan(seeds):
         variant, task, seed = key
@@ -220,6 +225,7 @@ def main() -> None:
         + "\n\n"
     )
     body, data = report(records, seeds)
+    data["other_runs"] = other_runs(args.out, "main_table", args.tag or args.device, records)
     png = plot(
         records,
         seeds,

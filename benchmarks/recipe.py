@@ -20,8 +20,11 @@ itself costs about 4 CPU hours. The batch and EMA settings of
 :data:`SETTINGS` are defined for a longer search and run only when ``--settings`` names them.
 
 It is resumable: each finished run writes ``record.json`` last, a run without one is trained again from the start,
-and ``--report-only`` tables what exists. The report names every setting, how many of the planned runs are done and
-which are missing. Results: ``benchmarks/results/recipe_<tag>.md`` and ``.json`` (tag: the device by default).
+and ``--report-only`` tables what exists. The results file keeps every finished run's record, and a run found there
+(same setting, flags, batch, steps, variant, task and seed; :func:`ledger`) counts as done, so a sitting on a fresh
+machine, whose ``--work`` is empty, goes on where the last one stopped. The report names every setting, how many of
+the planned runs are done and which are missing. Results: ``benchmarks/results/recipe_<tag>.md`` and ``.json``
+(tag: the device by default).
 """
 
 from __future__ import annotations
@@ -110,15 +113,59 @@ def plan(phase: str, settings: list[Setting], records: dict[tuple[str, str, int]
     return [(s, seed) for s in best for seed in CONFIRM_SEEDS]
 
 
-def load_records(work: Path, variant: str, tasks: list[str], budget: int) -> dict[tuple[str, str, int], dict]:
-    """Every finished run's record, keyed by (setting, task, seed)."""
+def ledger(out: Path, tag: str, names: tuple[str, ...] = ("recipe", "main_table")) -> list[dict]:
+    """The finished runs' records that the results files ``<out>/<name>_<tag>.json`` keep (by default both drivers'
+    that share these runs), tabled (``runs``) or not (``other_runs``); missing files keep none."""
+    rows = []
+    for name in names:
+        path = out / f"{name}_{tag}.json"
+        if path.exists():
+            data = json.loads(path.read_text())
+            rows += data.get("runs", []) + data.get("other_runs", [])
+    return rows
+
+
+def _identity(row: dict) -> tuple:
+    keys = ("setting", "batch_size", "steps", "variant", "task", "seed")
+    return (*(row.get(k) for k in keys), tuple(row.get("flags", ())))
+
+
+def other_runs(out: Path, name: str, tag: str, records: dict) -> list[dict]:
+    """The runs ``<out>/<name>_<tag>.json`` keeps that are none of ``records`` (other budgets, seeds, tasks or
+    settings): written back beside the tabled runs, so that a sitting with other options loses none."""
+    tabled = {_identity(r) for r in records.values()}
+    return [r for r in ledger(out, tag, (name,)) if _identity(r) not in tabled]
+
+
+def kept(
+    rows: list[dict], variant: str, task: str, setting: Setting, seed: int, budget: int, needs: tuple[str, ...] = ()
+) -> dict | None:
+    """The record in ``rows`` of exactly this run (setting name, flags, batch, variant, task, seed, and the steps
+    ``budget`` gives with the record's number of evaluations) holding every key of ``needs``, or None."""
+    want = (setting.name, list(setting.flags), setting.batch_size, variant, task, seed)
+    for row in rows:
+        got = tuple(row.get(k) for k in ("setting", "flags", "batch_size", "variant", "task", "seed"))
+        steps = setting.schedule(budget, max(len(row.get("evaluations", ())), 1))[1]
+        if got == want and row.get("steps") == steps and all(k in row for k in needs):
+            return {k: v for k, v in row.items() if k != "key"}
+    return None
+
+
+def load_records(
+    work: Path, variant: str, tasks: list[str], budget: int, rows: list[dict] = ()
+) -> dict[tuple[str, str, int], dict]:
+    """Every finished run's record, keyed by (setting, task, seed): from ``work``, else from ``rows``
+    (:func:`ledger`)."""
     out = {}
     for task in tasks:
         for setting in SETTINGS.values():
             for seed in (0, *CONFIRM_SEEDS):
                 path = run_dir(work, variant, task, setting, seed, budget) / "record.json"
-                if path.exists():
-                    out[(setting.name, task, seed)] = json.loads(path.read_text())
+                record = (
+                    json.loads(path.read_text()) if path.exists() else kept(rows, variant, task, setting, seed, budget)
+                )
+                if record is not None:
+                    out[(setting.name, task, seed)] = record
     return out
 
 
@@ -250,7 +297,11 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=20, help="episodes of each evaluation during training")
     p.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (one sitting)")
     p.add_argument("--work", type=Path, default=ROOT / "outputs" / "recipe", help="the runs, shared by the drivers")
-    p.add_argument("--report-only", action="store_true", help="train nothing: table the runs in --work")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="train nothing: table the finished runs (in --work and the results files)",
+    )
 
 
 def main() -> None:
@@ -271,7 +322,8 @@ def main() -> None:
     if unknown:
         p.error(f"unknown settings {unknown}; choose from {sorted(SETTINGS)}")
     settings = [SETTINGS[s] for s in args.settings.split(",")]
-    records = load_records(args.work, args.variant, tasks, args.budget_samples)
+    rows = ledger(args.out, args.tag or args.device)
+    records = load_records(args.work, args.variant, tasks, args.budget_samples, rows)
     todo = [(s, seed, t) for s, seed in plan(args.phase, settings, records, tasks) for t in tasks]
     new = 0
     for setting, seed, task in todo:
@@ -286,11 +338,12 @@ def main() -> None:
         new += 1
     planned = len(settings) * len(tasks) + 2 * len(CONFIRM_SEEDS) * len(tasks)
     body, data = report(records, tasks, planned, settings)
+    data["other_runs"] = other_runs(args.out, "recipe", args.tag or args.device, records)
     header = (
         f"PocketDP3-{args.variant}, {args.budget_samples:,} training samples per run, {args.evaluations} evaluations "
         f"of {args.episodes} fresh evaluation-stream episodes during training (each its own round); final = the "
         "last evaluation, SR5 = mean of the 5 best evaluations."
-        + (" Tabled with --report-only from the finished runs in --work." if args.report_only else "")
+        + (" Tabled with --report-only from the finished runs." if args.report_only else "")
         + "\n\n"
     )
     png = plot_curves(

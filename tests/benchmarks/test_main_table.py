@@ -118,3 +118,59 @@ def test_the_picture_has_the_papers_bar_for_every_task_and_ours_where_runs_finis
     assert len(heights) == len(TASKS) + 2 + 2  # the paper's ten, ours SR5 and final on door and push
     assert heights[len(TASKS) :] == [80.0, 50.0, 87.0, 40.0]  # door's mean over its 2 seeds, push's one
     assert len(axes[0].lines) == 2  # door's two seeds as dots, for SR5 and for the final weights
+
+
+def _kept(task, seed, **change):
+    """A finished run as the results file keeps it (the shipped setting at 200,000 samples, 5 evaluations)."""
+    period, steps = SETTING.schedule(200_000, main_table.EVALUATIONS)
+    row = {
+        "setting": SETTING.name,
+        "flags": list(SETTING.flags),
+        "batch_size": SETTING.batch_size,
+        "task": task,
+        "seed": seed,
+        "variant": "base",
+        "steps": steps,
+        "evaluations": [{"step": period * (i + 1), "success": 50.0, "n_episodes": 20} for i in range(5)],
+        "sr5": 50.0,
+        "final": 50.0,
+        "final_eval": {"success": 60.0, "n_episodes": 50, "first_seed": 1000},
+        "key": ["base", task, seed],
+    }
+    return {**row, **change}
+
+
+def test_a_sitting_on_a_fresh_machine_resumes_from_the_results_file(tmp_path, monkeypatch):
+    out, work = tmp_path / "results", tmp_path / "empty-work"
+    out.mkdir()
+    first, second, third = (t for t, _ in TASKS[:3])
+    rows = [
+        _kept(first, 0),
+        _kept(second, 0, flags=["--policy.optimizer_lr=3e-4"]),  # another setting's flags: not this run
+        _kept(third, 0, steps=780),  # another budget: not this run
+        _kept(TASKS[3][0], 1),
+    ]
+    rows[3].pop("final_eval")  # trained but never scored: its checkpoint is gone with the old machine
+    (out / "main_table_cpu.json").write_text(json.dumps({"runs": rows}))
+    records = main_table.load(work, 200_000, [0, 1], main_table.ledger(out, "cpu"))
+    assert sorted(records) == [("base", first, 0)]
+    assert "key" not in records[("base", first, 0)]
+
+    trained = []
+
+    def fake_train(work, variant, task, setting, seed, budget, **kwargs):  # lerobot-train, run for real elsewhere
+        run_dir(work, variant, task, setting, seed, budget).mkdir(parents=True)
+        trained.append(task)
+        return _kept(task, seed)
+
+    monkeypatch.setattr(main_table, "run_one", fake_train)
+    monkeypatch.setattr(main_table, "evaluate", lambda *a, **k: {"pc_success": 70.0, "n_episodes": 50})
+    argv = ["main_table", "--seeds", "0", "--work", str(work), "--out", str(out), "--max-runs", "1"]
+    monkeypatch.setattr("sys.argv", argv)
+    main_table.main()
+    assert trained == [second]  # the kept run is not trained again; the next one in the plan is
+    written = json.loads((out / "main_table_cpu.json").read_text())
+    assert {tuple(r["key"]) for r in written["runs"]} == {("base", first, 0), ("base", second, 0)}
+    # the runs this sitting did not table (another setting, budget, seed) stay in the file
+    assert written["other_runs"] == rows[1:]
+    assert main_table.ledger(out, "cpu") == written["runs"] + rows[1:]

@@ -115,3 +115,25 @@ def test_the_learning_curves_picture_has_a_panel_per_task_and_a_line_per_run(tmp
         assert len(ax.lines) == 3  # paper seed 0, lr1e-3 seeds 0 and 1
         assert sorted(t.get_text() for t in ax.get_legend().get_texts()) == ["lr1e-3", "paper"]  # a setting once
         assert list(ax.lines[0].get_xdata()) == [1.28, 2.56]  # steps x batch 128, in thousands
+
+
+def test_runs_kept_in_either_drivers_results_file_count_as_done_on_a_fresh_machine(tmp_path):
+    setting = recipe.SETTINGS["lr1e-3"]
+    period, steps = setting.schedule(200_000, 5)
+    row = {
+        "setting": setting.name,
+        "flags": list(setting.flags),
+        "batch_size": setting.batch_size,
+        "variant": "base",
+        "steps": steps,
+        "evaluations": [{"step": period * (i + 1), "success": 40.0} for i in range(5)],
+        "final": 40.0,
+        "sr5": 40.0,
+    }
+    (tmp_path / "main_table_cpu.json").write_text(json.dumps({"runs": [row | {"task": TASKS[0], "seed": 0}]}))
+    (tmp_path / "recipe_cpu.json").write_text(json.dumps({"runs": [row | {"task": TASKS[1], "seed": 1}]}))
+    rows = recipe.ledger(tmp_path, "cpu")
+    records = recipe.load_records(tmp_path / "empty-work", "base", TASKS, 200_000, rows)
+    assert sorted(records) == [("lr1e-3", TASKS[0], 0), ("lr1e-3", TASKS[1], 1)]
+    assert recipe.load_records(tmp_path / "empty-work", "base", TASKS, 100_000, rows) == {}  # another budget
+    assert recipe.load_records(tmp_path / "empty-work", "tiny", TASKS, 200_000, rows) == {}  # another variant
