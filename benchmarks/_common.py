@@ -40,11 +40,16 @@ ACTION = "action"
 # --------------------------------------------------------------------------------------------------
 
 
-def base_parser(description: str) -> argparse.ArgumentParser:
+def base_parser(description: str, quick: bool = True, threads: bool = True) -> argparse.ArgumentParser:
+    """The options every benchmark shares. ``quick`` and ``threads``: whether the benchmark has a smoke-test mode and
+    runs torch in its own process (drivers of lerobot-train and lerobot-eval subprocesses have neither, so they
+    offer neither flag rather than accept one that does nothing)."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where the models run")
-    parser.add_argument("--quick", action="store_true", help="few calls, for a smoke test (numbers are noisy)")
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (set explicitly)")
+    if quick:
+        parser.add_argument("--quick", action="store_true", help="few calls, for a smoke test (numbers are noisy)")
+    if threads:
+        parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (set explicitly)")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="folder for the markdown and JSON results")
     parser.add_argument(
         "--tag",

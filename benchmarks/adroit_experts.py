@@ -55,7 +55,7 @@ def rollout(env: gym.Env, expert, row: AdroitTask, seed: int, repeat: int) -> di
 def main() -> None:
     import gymnasium_robotics
 
-    p = base_parser(__doc__.splitlines()[0])
+    p = base_parser(__doc__.splitlines()[0], quick=False, threads=False)
     p.add_argument("--episodes", type=int, default=20)
     args = p.parse_args()
     gym.register_envs(gymnasium_robotics)

@@ -61,7 +61,7 @@ def train_step_seconds(args, root: Path, repo_id: str, extra: list[str], out: Pa
 
 
 def main() -> None:
-    p = base_parser(__doc__.split("\n")[0])
+    p = base_parser(__doc__.split("\n")[0], quick=False)
     p.add_argument("--depth-root", type=Path, required=True)
     p.add_argument("--depth-repo-id", required=True)
     p.add_argument("--points-root", type=Path, required=True)

@@ -216,7 +216,7 @@ def batch1_latency(device, calls: int, warmup: int, backends=("eager", "compile"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = base_parser(__doc__.splitlines()[0])
+    parser = base_parser(__doc__.splitlines()[0], quick=False)
     parser.set_defaults(device="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
         "--dry-run",

@@ -189,7 +189,7 @@ def _runs(records: dict[tuple[str, str, int], dict], variant: str, task: str, se
 
 
 def main() -> None:
-    p = base_parser(__doc__.splitlines()[0])
+    p = base_parser(__doc__.splitlines()[0], quick=False, threads=False)
     p.add_argument("--seeds", default="0,1,2")
     add_run_arguments(p)
     p.add_argument("--final-episodes", type=int, default=50, help="lerobot-eval episodes of the final weights")

@@ -193,7 +193,7 @@ def parse_runs(values: list[str]) -> dict[str, Path]:
 
 
 def main() -> None:
-    p = base_parser(__doc__.split("\n\n")[0])
+    p = base_parser(__doc__.split("\n\n")[0], quick=False, threads=False)
     p.add_argument("--env-type", default="adroit_pointcloud", help="LeRobot env type (default adroit_pointcloud)")
     p.add_argument(
         "--run",

@@ -290,7 +290,7 @@ def plot(data: dict, out: Path, title: str) -> Path:
 
 
 def main() -> None:
-    p = base_parser(__doc__.splitlines()[0])
+    p = base_parser(__doc__.splitlines()[0], quick=False, threads=False)
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--eval-freq", type=int, default=500)

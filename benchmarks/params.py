@@ -32,7 +32,7 @@ def _by_part(named: dict[str, int]) -> str:
 
 
 def main() -> None:
-    args = base_parser(__doc__.splitlines()[0]).parse_args()
+    args = base_parser(__doc__.splitlines()[0], quick=False).parse_args()
     setup(args)
     machine = machine_info(args.device)
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy

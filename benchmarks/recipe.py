@@ -305,7 +305,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main() -> None:
-    p = base_parser(__doc__.splitlines()[0])
+    p = base_parser(__doc__.splitlines()[0], quick=False, threads=False)
     p.add_argument("--phase", choices=["screen", "confirm"], default="screen")
     p.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     p.add_argument(

@@ -241,7 +241,7 @@ def summary_table(records: list[dict], tasks: list[str], budgets: list[str]) -> 
 
 
 def main() -> None:
-    p = base_parser(__doc__.splitlines()[0])
+    p = base_parser(__doc__.splitlines()[0], quick=False, threads=False)
     p.add_argument("--tasks", default="button-press-topdown-v3,assembly-v3,coffee-button-v3")
     p.add_argument("--policies", default="tiny,base,diffusion-small")
     p.add_argument("--seeds", default="0")
