@@ -126,6 +126,7 @@ def ledger(out: Path, tag: str, names: tuple[str, ...] = ("recipe", "main_table"
 
 
 def _identity(row: dict) -> tuple:
+    """What makes two records the same run: setting name, flags, batch, steps, variant, task, seed."""
     keys = ("setting", "batch_size", "steps", "variant", "task", "seed")
     return (*(row.get(k) for k in keys), tuple(row.get("flags", ())))
 
@@ -142,11 +143,11 @@ def kept(
 ) -> dict | None:
     """The record in ``rows`` of exactly this run (setting name, flags, batch, variant, task, seed, and the steps
     ``budget`` gives with the record's number of evaluations) holding every key of ``needs``, or None."""
-    want = (setting.name, list(setting.flags), setting.batch_size, variant, task, seed)
     for row in rows:
-        got = tuple(row.get(k) for k in ("setting", "flags", "batch_size", "variant", "task", "seed"))
         steps = setting.schedule(budget, max(len(row.get("evaluations", ())), 1))[1]
-        if got == want and row.get("steps") == steps and all(k in row for k in needs):
+        run = {"setting": setting.name, "flags": setting.flags, "batch_size": setting.batch_size, "steps": steps}
+        run |= {"variant": variant, "task": task, "seed": seed}
+        if _identity(row) == _identity(run) and all(k in row for k in needs):
             return {k: v for k, v in row.items() if k != "key"}
     return None
 

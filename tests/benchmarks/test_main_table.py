@@ -94,25 +94,14 @@ def test_evaluate_only_scores_the_trained_runs_and_trains_nothing(tmp_path, monk
     assert "2 of 13 planned runs done." in table and "Runs without training were left out" in table
 
 
-def test_the_picture_has_the_papers_bar_for_every_task_and_ours_where_runs_finished(tmp_path, monkeypatch):
+def test_the_picture_has_the_papers_bar_for_every_task_and_ours_where_runs_finished(tmp_path, drawn_axes):
     _write(tmp_path, "base", "adroit-door", 0, 90.0, 94.0)
     _write(tmp_path, "base", "adroit-door", 1, 70.0, 80.0)
     _write(tmp_path, "base", "push-v3", 0, 50.0, 40.0)
     records = main_table.load(tmp_path, 200_000, [0, 1, 2])
     assert main_table.plot({}, [0, 1, 2], tmp_path / "none.png", "t") is None
-
-    import matplotlib.pyplot as plt
-
-    axes = []
-    real_subplots = plt.subplots
-
-    def spy(*args, **kwargs):
-        fig, ax = real_subplots(*args, **kwargs)
-        axes.append(ax)
-        return fig, ax
-
-    monkeypatch.setattr(plt, "subplots", spy)
     png = main_table.plot(records, [0, 1, 2], tmp_path / "table.png", "t")
+    axes = drawn_axes
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     heights = [round(bar.get_height(), 1) for bar in axes[0].patches]
     assert len(heights) == len(TASKS) + 2 + 2  # the paper's ten, ours SR5 and final on door and push

@@ -87,7 +87,7 @@ def test_a_runs_last_evaluation_is_at_its_last_step(batch, period, steps):
     assert recipe.Setting("x", batch, (), "").schedule(200_000, evaluations=5) == (period, steps)
 
 
-def test_the_learning_curves_picture_has_a_panel_per_task_and_a_line_per_run(tmp_path, monkeypatch):
+def test_the_learning_curves_picture_has_a_panel_per_task_and_a_line_per_run(tmp_path, drawn_axes):
     records = {
         (name, task, seed): _record(name, task, seed, final)
         for name, seed, final in (("paper", 0, 40.0), ("lr1e-3", 0, 70.0), ("lr1e-3", 1, 60.0))
@@ -96,20 +96,7 @@ def test_the_learning_curves_picture_has_a_panel_per_task_and_a_line_per_run(tmp
     assert recipe.plot_curves({}, TASKS, tmp_path / "none.png", "t") is None
     png = recipe.plot_curves(records, TASKS, tmp_path / "curves.png", "t")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-
-    import matplotlib.pyplot as plt
-
-    drawn = []
-    real_subplots = plt.subplots
-
-    def spy(*args, **kwargs):
-        fig, axes = real_subplots(*args, **kwargs)
-        drawn.append(axes)
-        return fig, axes
-
-    monkeypatch.setattr(plt, "subplots", spy)
-    recipe.plot_curves(records, TASKS, tmp_path / "again.png", "t")
-    panels = drawn[0][0]
+    panels = drawn_axes[0][0]
     assert len(panels) == len(TASKS)
     for ax in panels:
         assert len(ax.lines) == 3  # paper seed 0, lr1e-3 seeds 0 and 1
