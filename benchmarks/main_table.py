@@ -1,7 +1,7 @@
 """The paper's main table rerun with the CPU recipe: PocketDP3-base on the ten tasks, PocketDP3-tiny on the three
 Adroit ones, 3 training seeds each, at the recipe search's budget of training samples.
 
-    python -m benchmarks.main_table [--seeds 0,1,2] [--max-runs N] [--report-only]
+    python -m benchmarks.main_table [--seeds 0,1,2] [--tasks T,..] [--variants base,tiny] [--max-runs N] [--report-only]
 
 Every run is a run of the recipe search (:func:`benchmarks.recipe.run_one` with the setting the ``cpu`` recipe was
 shipped from, in the same ``--work`` folder), so the search's seed-0 runs of that setting count here and are not
@@ -194,18 +194,37 @@ def main() -> None:
     add_run_arguments(p)
     p.add_argument("--final-episodes", type=int, default=50, help="lerobot-eval episodes of the final weights")
     p.add_argument(
+        "--tasks",
+        default=None,
+        help="train and score only these tasks, comma-separated (default: all); the table keeps every finished run",
+    )
+    p.add_argument("--variants", default="base,tiny", help="train and score only these variants (default: both)")
+    p.add_argument(
         "--evaluate-only",
         action="store_true",
         help="train nothing: score the final weights of the trained runs that lack it, then table",
     )
     args = p.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
+    known = [t for t, _ in TASKS]
+    only = known if args.tasks is None else args.tasks.split(",")
+    if unknown := [t for t in only if t not in known]:
+        p.error(f"unknown tasks {unknown}; choose from {known}")
+    variants = args.variants.split(",")
+    if unknown := [v for v in variants if v not in ("base", "tiny")]:
+        p.error(f"unknown variants {unknown}; choose from ['base', 'tiny']")
     records = load(args.work, args.budget_samples, seeds, ledger(args.out, args.tag or args.device))
     new = 0
     for key in plan(seeds):
         variant, task, seed = key
         trained = (run_dir(args.work, variant, task, SETTING, seed, args.budget_samples) / "record.json").exists()
-        if args.report_only or key in records or (args.evaluate_only and not trained):
+        if (
+            args.report_only
+            or key in records
+            or task not in only
+            or variant not in variants
+            or (args.evaluate_only and not trained)
+        ):
             continue
         if args.max_runs is not None and new >= args.max_runs:
             break

@@ -94,6 +94,37 @@ def test_evaluate_only_scores_the_trained_runs_and_trains_nothing(tmp_path, monk
     assert "2 of 13 planned runs done." in table and "Runs without training were left out" in table
 
 
+@pytest.mark.parametrize(
+    ("variants", "expected"),
+    [
+        ("base", [("base", "adroit-door", 1), ("base", "push-v3", 1), ("base", "adroit-door", 2)]),
+        ("base,tiny", [("base", "adroit-door", 1), ("base", "push-v3", 1), ("tiny", "adroit-door", 1)]),
+    ],
+)
+def test_tasks_and_variants_train_only_those_runs_in_plan_order(tmp_path, monkeypatch, variants, expected):
+    trained = []
+    monkeypatch.setattr(
+        main_table, "run", lambda work, variant, task, seed, *a: trained.append((variant, task, seed)) or {}
+    )
+    monkeypatch.setattr(main_table, "report", lambda records, seeds: ("", {}))
+    monkeypatch.setattr(main_table, "plot", lambda *a: None)
+    argv = ["main_table", "--seeds", "1,2", "--tasks", "push-v3,adroit-door", "--variants", variants]
+    monkeypatch.setattr("sys.argv", [*argv, "--work", str(tmp_path), "--out", str(tmp_path / "r"), "--max-runs", "3"])
+    main_table.main()
+    assert trained == expected
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [("--tasks", "door", "unknown tasks ['door']"), ("--variants", "big", "unknown variants ['big']")],
+)
+def test_an_unknown_task_or_variant_is_one_clear_error(tmp_path, monkeypatch, capsys, flag, value, message):
+    monkeypatch.setattr("sys.argv", ["main_table", flag, value, "--work", str(tmp_path), "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        main_table.main()
+    assert message in capsys.readouterr().err
+
+
 def test_the_picture_has_the_papers_bar_for_every_task_and_ours_where_runs_finished(tmp_path, drawn_axes):
     _write(tmp_path, "base", "adroit-door", 0, 90.0, 94.0)
     _write(tmp_path, "base", "adroit-door", 1, 70.0, 80.0)
