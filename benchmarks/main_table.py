@@ -22,7 +22,17 @@ from pathlib import Path
 
 from benchmarks._common import base_parser, machine_info, md_table, write_results
 from benchmarks.paper_tables import ADROIT, TASKS, paper
-from benchmarks.recipe import SETTINGS, SHIPPED, add_run_arguments, kept, ledger, other_runs, run_dir, run_one
+from benchmarks.recipe import (
+    SETTINGS,
+    SHIPPED,
+    add_run_arguments,
+    kept,
+    ledger,
+    other_runs,
+    run_dir,
+    run_one,
+    trained_on,
+)
 from benchmarks.success import ROOT, evaluate
 
 RECIPE = "cpu"
@@ -241,7 +251,7 @@ def main() -> None:
         "(their range). The paper: 3000 epochs, 3 seeds, SR5 over 15 evaluations."
         + (" Tabled with --report-only." if args.report_only else "")
         + (" Runs without training were left out (--evaluate-only)." if args.evaluate_only else "")
-        + "\n\n"
+        + f" {trained_on(records)}\n\n"
     )
     body, data = report(records, seeds)
     data["other_runs"] = other_runs(args.out, "main_table", args.tag or args.device, records)

@@ -175,6 +175,7 @@ def run_one(
 ) -> dict:
     """Train one run (again from the start if an earlier one stopped) and write its record last."""
     from lerobot_pocketdp3.metrics import parse_train_log, sr5_or_none
+    from lerobot_pocketdp3.precision import describe_device
 
     run = run_dir(work, variant, task, setting, seed, budget)
     shutil.rmtree(run, ignore_errors=True)
@@ -211,9 +212,20 @@ def run_one(
         "final": points[-1].success,
         "final_step": points[-1].step,
         "minutes": (time.time() - t0) / 60,
+        "trained_on": describe_device("cpu"),  # the CPU model and class: runs of one table may come from several
     }
     (run / "record.json").write_text(json.dumps(record, indent=1))
     return record
+
+
+def trained_on(records: dict) -> str:
+    """One sentence naming the CPUs the tabled runs trained on, with how many runs each, most first."""
+    counts: dict[str, int] = {}
+    for record in records.values():
+        cpu = record.get("trained_on", "a CPU not recorded")
+        counts[cpu] = counts.get(cpu, 0) + 1
+    parts = [f"{cpu}: {n} run{'s' * (n != 1)}" for cpu, n in sorted(counts.items(), key=lambda kv: -kv[1])]
+    return f"Trained on {'; '.join(parts)}." if parts else ""
 
 
 def _cell(record: dict) -> str:
@@ -345,7 +357,7 @@ def main() -> None:
         f"of {args.episodes} fresh evaluation-stream episodes during training (each its own round); final = the "
         "last evaluation, SR5 = mean of the 5 best evaluations."
         + (" Tabled with --report-only from the finished runs." if args.report_only else "")
-        + "\n\n"
+        + f" {trained_on(records)}\n\n"
     )
     png = plot_curves(
         records,

@@ -124,3 +124,15 @@ def test_runs_kept_in_either_drivers_results_file_count_as_done_on_a_fresh_machi
     assert sorted(records) == [("lr1e-3", TASKS[0], 0), ("lr1e-3", TASKS[1], 1)]
     assert recipe.load_records(tmp_path / "empty-work", "base", TASKS, 100_000, rows) == {}  # another budget
     assert recipe.load_records(tmp_path / "empty-work", "tiny", TASKS, 200_000, rows) == {}  # another variant
+
+
+def test_the_header_names_every_cpu_the_runs_trained_on_with_counts():
+    amd, intel = "AMD EPYC (torch CPU capability AVX2)", "Intel Xeon (torch CPU capability AVX512)"
+    records = {
+        ("a", "door", 0): {"trained_on": intel},
+        ("a", "door", 1): {"trained_on": amd},
+        ("a", "door", 2): {"trained_on": amd},
+        ("a", "push", 0): {},
+    }
+    assert recipe.trained_on(records) == f"Trained on {amd}: 2 runs; {intel}: 1 run; a CPU not recorded: 1 run."
+    assert recipe.trained_on({}) == ""
