@@ -238,19 +238,31 @@ def report(
     records: dict[tuple[str, str, int], dict], tasks: list[str], planned: int, settings: list[Setting]
 ) -> tuple[str, dict]:
     """The markdown table (one row per setting searched and per setting with a finished run: per task final / SR5 per
-    seed, their means) and its data."""
+    seed, and their means over the tasks, each task weighted alike however many seeds it has) and its data."""
     rows = []
     for setting in SETTINGS.values():
         if setting not in settings and not any(k[0] == setting.name for k in records):
             continue
-        cells, finals = [], []
+        cells, finals, sr5s, n_runs = [], [], [], 0
         for task in tasks:
             runs = [records[k] for k in sorted(records) if k[0] == setting.name and k[1] == task]
-            finals += [r["final"] for r in runs]
+            n_runs += len(runs)
+            if runs:
+                finals.append(statistics.mean(r["final"] for r in runs))
+            if scored := [r["sr5"] for r in runs if r["sr5"] is not None]:
+                sr5s.append(statistics.mean(scored))
             cells.append(" / ".join(_cell(r) for r in runs) or "not run")
-        mean = f"{statistics.mean(finals):.1f} ({len(finals)} run{'s' if len(finals) > 1 else ''})" if finals else "-"
-        rows.append([setting.name, setting.batch_size, " ".join(setting.flags) or "(defaults)", *cells, mean])
-    headers = ["setting", "batch", "flags", *[f"{t}: final (SR5) per seed" for t in tasks], "mean final"]
+        mean = f"{statistics.mean(finals):.1f} ({n_runs} run{'s' * (n_runs != 1)})" if finals else "-"
+        mean_sr5 = f"{statistics.mean(sr5s):.1f}" if sr5s else "-"
+        rows.append([setting.name, setting.batch_size, " ".join(setting.flags) or "(defaults)", *cells, mean, mean_sr5])
+    headers = [
+        "setting",
+        "batch",
+        "flags",
+        *[f"{t}: final (SR5) per seed" for t in tasks],
+        "mean final (tasks alike)",
+        "mean SR5 (tasks alike)",
+    ]
     curves = [
         [
             r["setting"],

@@ -73,7 +73,7 @@ def test_records_are_found_again_and_the_report_counts_what_is_done(tmp_path):
     body, data = recipe.report(records, TASKS, planned=22, settings=settings)
     assert body.startswith("2 of 22 planned runs done.")
     row = next(line for line in body.splitlines() if line.startswith("| lr1e-3 |"))
-    assert "40 (39)" in row and "70 (69)" in row and "55.0 (2 runs)" in row
+    assert "40 (39)" in row and "70 (69)" in row and "| 55.0 (2 runs) | 54.0 |" in row
     assert next(line for line in body.splitlines() if line.startswith("| paper |")).count("not run") == 2
     assert len(data["runs"]) == 2
     assert "| lr1e-3 | assembly-v3 | 0 | 20 | 10: 0, 20: 70 |" in body
@@ -136,3 +136,15 @@ def test_the_header_names_every_cpu_the_runs_trained_on_with_counts():
     }
     assert recipe.trained_on(records) == f"Trained on {amd}: 2 runs; {intel}: 1 run; a CPU not recorded: 1 run."
     assert recipe.trained_on({}) == ""
+
+
+def test_the_means_weigh_every_task_alike_however_many_seeds_it_has():
+    records = {
+        ("lr1e-3", TASKS[0], 0): _record("lr1e-3", TASKS[0], 0, 40.0),
+        ("lr1e-3", TASKS[0], 1): _record("lr1e-3", TASKS[0], 1, 60.0),
+        ("lr1e-3", TASKS[1], 0): _record("lr1e-3", TASKS[1], 0, 70.0),
+    }
+    body, _ = recipe.report(records, TASKS, planned=3, settings=[recipe.SETTINGS["lr1e-3"]])
+    row = next(line for line in body.splitlines() if line.startswith("| lr1e-3 |"))
+    # door's two seeds average 50, assembly's one 70: 60 (the three runs alike would give 56.7); SR5 one less each
+    assert row.endswith("| 60.0 (3 runs) | 59.0 |")
