@@ -96,7 +96,15 @@ def test_training_step_matches_today(n_points, batch_size, chunk_points, precisi
     if chunk_points is not None:
         new.model.obs_encoder.pointcloud.CPU_CHUNK_POINTS = chunk_points
     loss, grads = loss_and_grads(new, _saved_batch(case), torch.bfloat16 if precision == "bf16" else None)
-    np.testing.assert_allclose(loss.item(), SAVED[f"{case}/{precision}/loss"], rtol=1e-6, atol=0)
+    if precision == "bf16":
+        # bf16 products round as the CPU's kernels round them (oneDNN has AMX, AVX-512 and AVX2 ones), so the saved
+        # bf16 loss, from an AVX2 CPU, is matched to bf16 rounding only; bitwise, the loss is the dense path's here.
+        new.model.obs_encoder.pointcloud.winners_backward = False
+        dense_loss, _ = loss_and_grads(new, _saved_batch(case), torch.bfloat16)
+        torch.testing.assert_close(loss, dense_loss, rtol=1e-6, atol=0)
+        np.testing.assert_allclose(loss.item(), SAVED[f"{case}/bf16/loss"], rtol=1e-3, atol=0)
+    else:
+        np.testing.assert_allclose(loss.item(), SAVED[f"{case}/fp32/loss"], rtol=1e-6, atol=0)
     if precision == "fp32":
         _assert_grads_match(grads, _saved_grads(case, "fp32"))
         return
