@@ -34,6 +34,7 @@ import json
 import shutil
 import statistics
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -220,11 +221,8 @@ def run_one(
 
 def trained_on(records: dict) -> str:
     """One sentence naming the CPUs the tabled runs trained on, with how many runs each, most first."""
-    counts: dict[str, int] = {}
-    for record in records.values():
-        cpu = record.get("trained_on", "a CPU not recorded")
-        counts[cpu] = counts.get(cpu, 0) + 1
-    parts = [f"{cpu}: {n} run{'s' * (n != 1)}" for cpu, n in sorted(counts.items(), key=lambda kv: -kv[1])]
+    counts = Counter(record.get("trained_on", "a CPU not recorded") for record in records.values())
+    parts = [f"{cpu}: {n} run{'s' * (n != 1)}" for cpu, n in counts.most_common()]
     return f"Trained on {'; '.join(parts)}." if parts else ""
 
 
