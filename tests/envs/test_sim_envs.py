@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import pickle
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
@@ -152,5 +153,78 @@ def test_vector_env_from_the_config_matches_its_features(suite):
         for _ in range(3):
             _, _, terminated, truncated, info = vec.step(np.zeros((2, action_dim), dtype=np.float32))
         assert (truncated | terminated).all() and info["is_success"].shape == (2,)
+    finally:
+        vec.close()
+
+
+def test_video_frames_render_rgb_in_the_first_envs_of_a_build_only(suite, monkeypatch):
+    """``video_build`` (pixels off, LeRobot 0.7's videos): the first VIDEO_ENVS envs of one build render the RGB a
+    ``use_pixels`` env renders, the later ones return black frames of its shape, a new build starts over, and the
+    point cloud is the same in every env as without pixels."""
+    from lerobot_pocketdp3.envs import base
+
+    monkeypatch.setattr(base, "VIDEO_ENVS", 2)
+    env_class, _, task, _, action_dim = SUITES[suite]
+    make = lambda **kw: env_class(task, image_size=48, episode_length=5, **kw)  # noqa: E731
+    build = next(base._video_builds)  # a build no other test made
+    first, second, third = (make(use_pixels=False, video_build=build) for _ in range(3))
+    next_build = make(use_pixels=False, video_build=next(base._video_builds))
+    rendered, plain = make(use_pixels=True), make(use_pixels=False)
+    envs = (first, second, third, next_build, rendered, plain)
+    try:
+        for step in range(2):
+            if step == 0:
+                obs = [e.reset(seed=3)[0] for e in envs]
+            else:
+                obs = [e.step(np.full(action_dim, 0.3, dtype=np.float32))[0] for e in envs]
+            for o in obs[:4]:
+                assert o["pixels"].shape == (48, 48, 3) and o["pixels"].dtype == np.uint8
+            assert obs[0]["pixels"].any()
+            for o in (obs[0], obs[1], obs[3]):
+                np.testing.assert_array_equal(o["pixels"], obs[4]["pixels"])
+            assert not obs[2]["pixels"].any()
+            assert "pixels" not in obs[5]
+            for o in obs:
+                np.testing.assert_array_equal(o["pointcloud"], obs[5]["pointcloud"])
+            assert all(e.observation_space.contains(o) for e, o in zip(envs[:5], obs[:5], strict=True))
+        np.testing.assert_array_equal(third.render(), rendered.render())  # render() still renders on demand
+    finally:
+        for e in envs:
+            e.close()
+
+
+def test_sim_settings_ask_for_video_frames_not_pixels(suite):
+    from lerobot_pocketdp3 import compat
+
+    if not compat.ENVS_FROM_SIM_SETTINGS:
+        pytest.skip("this LeRobot builds the envs through create_envs and renders its videos with render()")
+    _, config_class, task, _, _ = SUITES[suite]
+    cfg = config_class(task=task, use_pixels=False)
+    builds = [cfg.sim_settings()["kwargs"]["gym_kwargs"] for _ in range(2)]
+    assert all(not kw["use_pixels"] for kw in builds)
+    assert builds[0]["video_build"] != builds[1]["video_build"]
+    assert "video_build" not in config_class(task=task, use_pixels=True).sim_settings()["kwargs"]["gym_kwargs"]
+
+
+def test_lerobot_vector_env_records_real_frames_from_the_first_envs(suite, monkeypatch):
+    """Through LeRobot's own make_env, pixels off: the frames LeRobot's evaluation records (the first envs'
+    ``render()``) are real RGB, the rest of the batch black."""
+    from lerobot.envs import make_env
+
+    from lerobot_pocketdp3.envs import base
+
+    monkeypatch.setattr(base, "VIDEO_ENVS", 2)
+    _, config_class, task, _, action_dim = SUITES[suite]
+    vec = make_env(config_class(task=task, episode_length=3, use_pixels=False, image_size=48), n_envs=3)[task][0]
+    try:
+        vec.reset(seed=[0, 1, 2])
+        vec.step(np.zeros((3, action_dim), dtype=np.float32))
+        if isinstance(vec, gym.vector.SyncVectorEnv):  # LeRobot 0.6: render() renders
+            frames = [e.render() for e in vec.envs]
+            assert all(f.any() for f in frames)
+        else:
+            frames = vec.call("render")
+            assert [f.shape for f in frames] == [(48, 48, 3)] * 3
+            assert frames[0].any() and frames[1].any() and not frames[2].any()
     finally:
         vec.close()

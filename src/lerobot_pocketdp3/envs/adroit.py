@@ -7,7 +7,7 @@ Built on gymnasium-robotics' ``AdroitHand*-v1`` envs (the ``adroit`` extra: ``pi
   (``mujoco.Renderer`` depth in metres) through the one depth -> points converter
   (:class:`lerobot_pocketdp3.depth.DepthToPointCloud`), cropped to the task's box;
 * ``agent_pos``: (24,) float32, DP3's hand joints (a slice of ``qpos``, per task);
-* ``pixels``: (H, W, 3) uint8 RGB from the same camera, present when ``use_pixels`` (off by default).
+* ``pixels``: (H, W, 3) uint8 RGB from the same camera, present when ``use_pixels`` (off by default) or ``video_build``.
 
 Actions are (28,) door, (26,) hammer, (24,) pen, in [-1, 1]; each env step applies the action for the task's
 ``action_repeat`` (2) simulator steps. Episodes are truncated after the task's length (door and hammer 100, pen 50
@@ -191,7 +191,7 @@ class AdroitPointCloudEnv(base.PointCloudSimEnv):
     ) -> None:
         """``episode_length`` None: the task's. ``common``: the arguments every suite's env takes
         (:class:`~lerobot_pocketdp3.envs.base.PointCloudSimEnv`: ``n_points``, ``image_size``, ``fast_render``,
-        ``render_mode``, ``scene_stream``, ``scene_round``)."""
+        ``render_mode``, ``scene_stream``, ``scene_round``, ``video_build``)."""
         self.row = get_task(task)
         self.success_rule = get_success_rule(success_rule)
         require_gymnasium_robotics()

@@ -21,8 +21,10 @@ do; Mesa's llvmpipe on a machine without a GPU). Where no GL backend works, the 
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import logging
 import os
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -68,6 +70,19 @@ GYM_NAMESPACE = "lerobot_pocketdp3"
 """The namespace of the Gymnasium ids this package registers: LeRobot imports a module of that name to find them."""
 
 _FAST_RENDER_OFF_FLAGS = ("mjRND_SHADOW", "mjRND_REFLECTION")
+
+VIDEO_ENVS = 10
+"""How many envs of one build render the frames of LeRobot's evaluation videos when pixels are off: LeRobot records
+the first envs of a batch (lerobot-eval 10, lerobot-train's evaluations 4)."""
+
+_video_builds = itertools.count()
+_envs_per_video_build: Counter[int] = Counter()
+
+
+def _claim_video_frames(video_build: int) -> bool:
+    """Whether the next env of ``video_build`` built in this process is one of its first :data:`VIDEO_ENVS`."""
+    _envs_per_video_build[video_build] += 1
+    return _envs_per_video_build[video_build] <= VIDEO_ENVS
 
 
 class RenderingUnavailableError(RuntimeError):
@@ -253,6 +268,7 @@ class PointCloudSimEnv(gym.Env):
         render_mode: str | None = "rgb_array",
         scene_stream: SceneStream = EVAL_STREAM,
         scene_round: int = 0,
+        video_build: int | None = None,
     ) -> None:
         """Checks the arguments every suite's env takes and sets its attributes, spaces and episode state.
 
@@ -266,6 +282,11 @@ class PointCloudSimEnv(gym.Env):
             render_mode: "rgb_array" or None.
             scene_stream: "eval" (what LeRobot-built envs use) or "demo" (demonstration collection).
             scene_round: the evaluation round (:mod:`lerobot_pocketdp3.envs.scenes`).
+            video_build: with ``use_pixels`` off, ``pixels`` anyway, for a LeRobot that records its videos from
+                the RGB observation (0.7): the first :data:`VIDEO_ENVS` envs built in this process with the same
+                ``video_build`` render them, the others return black frames (the same shape and dtype), so that
+                a batch renders RGB only where LeRobot records it. Nothing else changes: the point cloud comes
+                from its own depth pass either way.
         """
         scene_seed(0, scene_stream, scene_round)  # validates the stream name and the round
         for name, value in (("n_points", n_points), ("image_size", image_size)):
@@ -280,6 +301,13 @@ class PointCloudSimEnv(gym.Env):
         self.episode_length = episode_length
         self._max_episode_steps = episode_length  # read by lerobot-eval
         self.use_pixels = use_pixels
+        self.video_build = video_build
+        # which pixels this env returns: rendered, black or none
+        self._renders_rgb = use_pixels or (video_build is not None and _claim_video_frames(video_build))
+        self._black_rgb: np.ndarray | None = None
+        if video_build is not None and not self._renders_rgb:
+            self._black_rgb = np.zeros((image_size, image_size, 3), dtype=np.uint8)
+            self._black_rgb.flags.writeable = False
         self.fast_render = fast_render
         self.render_mode = render_mode
         self.scene_stream = scene_stream
@@ -290,7 +318,7 @@ class PointCloudSimEnv(gym.Env):
             "pointcloud": spaces.Box(-np.inf, np.inf, shape=(n_points, 3), dtype=np.float32),
             "agent_pos": spaces.Box(-np.inf, np.inf, shape=(len(self.state_names),), dtype=np.float32),
         }
-        if use_pixels:
+        if use_pixels or video_build is not None:
             obs["pixels"] = spaces.Box(0, 255, shape=(image_size, image_size, 3), dtype=np.uint8)
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.action_dim,), dtype=np.float32)
@@ -346,11 +374,17 @@ class PointCloudSimEnv(gym.Env):
 
     def _observe(self) -> dict[str, np.ndarray]:
         sim = self._ensure_sim()
-        rgb, depth = sim.render(rgb=self.use_pixels)
-        obs = {"pointcloud": sim.pointcloud(depth), "agent_pos": sim.agent_pos()}
+        rgb, depth = sim.render(rgb=self._renders_rgb)
+        return self._with_pixels({"pointcloud": sim.pointcloud(depth), "agent_pos": sim.agent_pos()}, rgb)
+
+    def _with_pixels(self, obs: dict[str, np.ndarray], rgb: np.ndarray | None) -> dict[str, np.ndarray]:
+        """``obs`` with its ``pixels``: ``rgb`` where this env renders them, black where it only fills the key
+        (``video_build``), none without pixels. A black frame is not kept for :meth:`render`."""
+        self._last_rgb = rgb
+        if rgb is None:
+            rgb = self._black_rgb
         if rgb is not None:
             obs["pixels"] = rgb
-        self._last_rgb = rgb
         return obs
 
     def _checked_action(self, action: np.ndarray, hint: str = "") -> np.ndarray:
@@ -549,7 +583,8 @@ class PointCloudEnvConfig(EnvConfig):
     def sim_settings(self) -> dict[str, Any]:
         """LeRobot 0.7's description of the env: its Gymnasium integration builds ``gym.make(env_id, task=...,
         **gym_kwargs)``. The env also returns ``pixels``, even with ``use_pixels`` off: LeRobot 0.7 renders its
-        evaluation videos from the RGB observation and has no other way to get a frame."""
+        evaluation videos from the RGB observation and has no other way to get a frame. Only the envs it records
+        render them (``video_build``: each call is a new build, since LeRobot builds once per evaluation)."""
         self.require_simulator()
         tasks = self.tasks
         if len(tasks) != 1:
@@ -560,11 +595,13 @@ class PointCloudEnvConfig(EnvConfig):
         kwargs = self.gym_kwargs
         if "use_pixels" in kwargs and not kwargs["use_pixels"]:
             logger.info(
-                "%s: pixels on, LeRobot %s renders its videos from the env's RGB observation",
+                "%s: RGB rendered in the first %d envs of each batch, for LeRobot %s's evaluation videos (it "
+                "records them from the env's RGB observation); the others return black frames",
                 self.type,
+                VIDEO_ENVS,
                 compat.lerobot_version(),
             )
-            kwargs = {**kwargs, "use_pixels": True}
+            kwargs = {**kwargs, "video_build": next(_video_builds)}
         return {
             "type": "gym",
             "task": tasks[0],

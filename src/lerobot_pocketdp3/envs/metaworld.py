@@ -7,7 +7,7 @@ Observation dict (one env; a vector env adds a leading batch axis):
   camera from the task table);
 * ``agent_pos``: (9,) float32, DP3's state: the ``endEffector``, ``rightEndEffector`` and
   ``leftEndEffector`` site positions;
-* ``pixels``: (H, W, 3) uint8 RGB from the same camera (128 x 128), present when ``use_pixels``;
+* ``pixels``: (H, W, 3) uint8 RGB from the same camera (128 x 128), present when ``use_pixels`` (or ``video_build``);
 * ``depth``: (depth_height, depth_width, 1) float32 millimetres from the same camera, rendered at a real depth
   camera's resolution (480 x 640), *instead of* ``pointcloud`` when ``use_depth``: the policy's depth step
   makes the cloud, as on a robot (:mod:`lerobot_pocketdp3.depth`). The config renames it to ``depth_key``.
@@ -175,7 +175,8 @@ class MetaWorldPointCloudEnv(base.PointCloudSimEnv):
         **common: Any,
     ) -> None:
         """``common``: the arguments every suite's env takes (:class:`~lerobot_pocketdp3.envs.base.PointCloudSimEnv`:
-        ``n_points``, ``image_size``, ``fast_render``, ``render_mode``, ``scene_stream``, ``scene_round``)."""
+        ``n_points``, ``image_size``, ``fast_render``, ``render_mode``, ``scene_stream``, ``scene_round``,
+        ``video_build``)."""
         self.row = get_task(task)
         self.task = self.task_description = self.row.name
         super().__init__(
@@ -206,13 +207,10 @@ class MetaWorldPointCloudEnv(base.PointCloudSimEnv):
         if not self.use_depth:
             return super()._observe()
         sim = self._ensure_sim()
-        rgb, _ = sim.render(rgb=self.use_pixels, depth=False)
+        rgb, _ = sim.render(rgb=self._renders_rgb, depth=False)
         # millimetres, (H, W, 1): what LeRobot's reader gives for a recorded depth camera
         obs = {"depth": (sim.render_depth() * np.float32(1000.0))[..., None], "agent_pos": sim.agent_pos()}
-        if rgb is not None:
-            obs["pixels"] = rgb
-        self._last_rgb = rgb
-        return obs
+        return self._with_pixels(obs, rgb)
 
     def _reset_sim(self, sim: _Simulation, sim_seed: int) -> np.ndarray:
         sim.env.seed(sim_seed)  # MetaWorld's reset ignores its seed argument
