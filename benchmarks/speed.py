@@ -24,9 +24,10 @@ parts:
    scenes, seeds 1000-1019), an untrained tiny policy so that every episode runs its 200 steps, in the same
    precision as training, each revision with its own env and policy code; wall time with its stages (render,
    points, policy, simulation; a stage the revision's env has no method for is left out). ``--skip-eval`` leaves it
-   out (it needs MuJoCo rendering).
+   out (it needs MuJoCo rendering); ``--skip-latency`` leaves out part 2.
 
-    python -m benchmarks.speed [--baseline-rev REV] [--device cuda] [--quick] [--skip-train] [--skip-eval]
+    python -m benchmarks.speed [--baseline-rev REV] [--device cuda] [--quick] [--skip-train] [--skip-latency]
+        [--skip-eval]
 
 Both sides start from the baseline's freshly initialised weights (the new side loads its state dict; if the two
 state dicts do not match, each keeps its own seeded initialisation and the results say so). A baseline other than
@@ -576,6 +577,7 @@ def main() -> None:
     )
     parser.add_argument("--skip-eval", action="store_true", help="leave out the MetaWorld evaluation part")
     parser.add_argument("--skip-train", action="store_true", help="leave out the training part")
+    parser.add_argument("--skip-latency", action="store_true", help="leave out the latency and control-step parts")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--task", default="assembly-v3")
     parser.add_argument(
@@ -641,35 +643,8 @@ def _run(sides: Sides, args, device, amp: bool, quick: bool) -> tuple[str, dict]
             + md_table(headers, t_rows)
             + "\n\n"
         )
-    l_rows, s_rows, data["latency"] = bench_latency(
-        sides, n_calls=20 if quick else 200, n_warmup=3 if quick else 20, rounds=2 if quick else 5, amp=amp
-    )
-    body += (
-        "### Latency, batch 1, 2 DDIM steps (medians)\n\n"
-        + md_table(
-            ["Implementation", "Model only (ms)", "vs baseline", "End to end (ms)", "vs baseline", "Calls"], l_rows
-        )
-        + "\n\nEnd-to-end stages (medians, ms):\n\n"
-        + md_table(["Implementation", *STAGES], s_rows)
-    )
-    ep_rows, data["episode"] = bench_episode(sides, n_chunks=10 if quick else 100, rounds=2 if quick else 5)
-    body += (
-        "\n\n### Control steps through select_action, depth image to action, batch 1 (medians, ms)\n\n"
-        "Every 8th step samples a chunk; the step before it is the one whose observation the chunk also uses "
-        "(2 observation steps), which the new code encodes as it arrives.\n\n"
-        + md_table(
-            [
-                "Implementation",
-                "Chunk step",
-                "vs baseline",
-                "Step before a chunk",
-                "Other steps",
-                "Mean step",
-                "Chunk steps timed",
-            ],
-            ep_rows,
-        )
-    )
+    if not args.skip_latency:
+        body += _latency_parts(sides, data, quick, amp)
     if not args.skip_eval:
         n_episodes = 4 if quick else args.eval_episodes
         e_table, data["eval"] = bench_eval(sides, n_episodes, args.task, amp)
@@ -686,6 +661,39 @@ def _run(sides: Sides, args, device, amp: bool, quick: bool) -> tuple[str, dict]
             "same weights.\n"
         )
     return body, data
+
+
+def _latency_parts(sides: Sides, data: dict, quick: bool, amp: bool) -> str:
+    """The latency and control-step parts: their markdown, their data into ``data``."""
+    l_rows, s_rows, data["latency"] = bench_latency(
+        sides, n_calls=20 if quick else 200, n_warmup=3 if quick else 20, rounds=2 if quick else 5, amp=amp
+    )
+    body = (
+        "### Latency, batch 1, 2 DDIM steps (medians)\n\n"
+        + md_table(
+            ["Implementation", "Model only (ms)", "vs baseline", "End to end (ms)", "vs baseline", "Calls"], l_rows
+        )
+        + "\n\nEnd-to-end stages (medians, ms):\n\n"
+        + md_table(["Implementation", *STAGES], s_rows)
+    )
+    ep_rows, data["episode"] = bench_episode(sides, n_chunks=10 if quick else 100, rounds=2 if quick else 5)
+    return body + (
+        "\n\n### Control steps through select_action, depth image to action, batch 1 (medians, ms)\n\n"
+        "Every 8th step samples a chunk; the step before it is the one whose observation the chunk also uses "
+        "(2 observation steps), which the new code encodes as it arrives.\n\n"
+        + md_table(
+            [
+                "Implementation",
+                "Chunk step",
+                "vs baseline",
+                "Step before a chunk",
+                "Other steps",
+                "Mean step",
+                "Chunk steps timed",
+            ],
+            ep_rows,
+        )
+    )
 
 
 if __name__ == "__main__":
