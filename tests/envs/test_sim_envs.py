@@ -228,3 +228,22 @@ def test_lerobot_vector_env_records_real_frames_from_the_first_envs(suite, monke
             assert frames[0].any() and frames[1].any() and not frames[2].any()
     finally:
         vec.close()
+
+
+def test_video_envs_cover_every_episode_lerobot_records():
+    """VIDEO_ENVS is at least the number of episodes of a batch that LeRobot 0.7's lerobot-eval and lerobot-train
+    record (read from their source), so no recorded video is black after a LeRobot upgrade unnoticed."""
+    import inspect
+    import re
+
+    from lerobot_pocketdp3 import compat
+    from lerobot_pocketdp3.envs import base
+
+    if not compat.ENVS_FROM_SIM_SETTINGS:
+        pytest.skip("this LeRobot renders its videos with render(), not from the RGB observation")
+    from lerobot.scripts import lerobot_eval, lerobot_train
+
+    counts = [int(n) for n in re.findall(r"max_episodes_rendered=(\d+)", inspect.getsource(lerobot_train))]
+    counts += [int(n) for n in re.findall(r"max_episodes_rendered = .*?else (\d+)", inspect.getsource(lerobot_eval))]
+    assert len(counts) >= 2, counts
+    assert max(counts) <= base.VIDEO_ENVS
