@@ -301,7 +301,6 @@ class PointCloudSimEnv(gym.Env):
         self.episode_length = episode_length
         self._max_episode_steps = episode_length  # read by lerobot-eval
         self.use_pixels = use_pixels
-        self.video_build = video_build
         # which pixels this env returns: rendered, black or none
         self._renders_rgb = use_pixels or (video_build is not None and _claim_video_frames(video_build))
         self._black_rgb: np.ndarray | None = None
