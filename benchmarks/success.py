@@ -41,7 +41,7 @@ from pathlib import Path
 
 from benchmarks._common import base_parser, machine_info, md_table, write_results
 from lerobot_pocketdp3.compat import precision_flags, tracker_flags
-from lerobot_pocketdp3.envs import env_type_for
+from lerobot_pocketdp3.envs import TRAIN_VIDEO_ENVS, env_type_for
 from lerobot_pocketdp3.precision import bf16_is_native
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -160,6 +160,7 @@ def train(
             f"--env.type={env_type_for(task)}",
             f"--env.task={task}",
             f"--env.use_pixels={pixels}",
+            f"--env.video_envs={TRAIN_VIDEO_ENVS}",  # RGB only for the episodes lerobot-train records
             f"--env_eval_freq={eval_freq}",
             f"--eval.n_episodes={eval_episodes}",
             f"--eval.batch_size={eval_episodes}",

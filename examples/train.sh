@@ -35,7 +35,7 @@ lerobot-train \
   --policy.type=pocketdp3 --policy.variant="$VARIANT" --policy.device=cpu $RELEASE_FLAGS $RECIPE_FLAGS \
   --policy.push_to_hub=false \
   --dataset.repo_id="$REPO_ID" --dataset.root="$DATA" \
-  --env.type="$ENV_TYPE" --env.task="$TASK" --env.use_pixels="${USE_PIXELS:-false}" \
+  --env.type="$ENV_TYPE" --env.task="$TASK" --env.use_pixels="${USE_PIXELS:-false}" --env.video_envs=4 \
   --env_eval_freq="$EVAL_FREQ" --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size="$EVAL_EPISODES" --eval.use_async_envs=false \
   --steps="$STEPS" --batch_size="$BATCH" --save_freq="$STEPS" --log_freq=50 \
   --num_workers="$WORKERS" --seed="$SEED" --output_dir="$RUN" ${TRAIN_ARGS:-} \

@@ -130,6 +130,7 @@ def test_examples_train_with_evaluation_then_evaluate(env_type, tmp_path):
     ckpt = run / "checkpoints" / "last" / "pretrained_model"
     train_config = json.loads((ckpt / "train_config.json").read_text())
     assert train_config["env"]["type"] == env_type and train_config["policy"]["use_amp"] is False
+    assert train_config["env"]["video_envs"] == 4  # RGB only for the episodes lerobot-train records
     expected = RECIPES[recipe or "paper"].policy
     assert {k: train_config["policy"][k] for k in expected} == {k: float(v) for k, v in expected.items()}
     assert train_config["policy"]["optimizer_lr"] == (1e-3 if recipe else PocketDP3Config().optimizer_lr)

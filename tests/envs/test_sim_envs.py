@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import pickle
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -203,19 +204,49 @@ def test_sim_settings_ask_for_video_frames_not_pixels(suite):
     builds = [cfg.sim_settings()["kwargs"]["gym_kwargs"] for _ in range(2)]
     assert all(not kw["use_pixels"] for kw in builds)
     assert builds[0]["video_build"] != builds[1]["video_build"]
+    assert [kw["video_envs"] for kw in builds] == [cfg.video_envs] * 2 == [10] * 2
+    four = config_class(task=task, use_pixels=False, video_envs=4).sim_settings()["kwargs"]["gym_kwargs"]
+    assert four["video_envs"] == 4
     assert "video_build" not in config_class(task=task, use_pixels=True).sim_settings()["kwargs"]["gym_kwargs"]
 
 
-def test_lerobot_vector_env_records_real_frames_from_the_first_envs(suite, monkeypatch):
-    """Through LeRobot's own make_env, pixels off: the frames LeRobot's evaluation records (the first envs'
-    ``render()``) are real RGB, the rest of the batch black."""
-    from lerobot.envs import make_env
-
+@pytest.mark.parametrize("video_envs", [0, 1])
+def test_video_envs_sets_how_many_envs_of_a_build_render_rgb(suite, video_envs):
+    """``video_envs`` (the config's ``--env.video_envs``) overrides VIDEO_ENVS: 1 renders the first env of a build
+    and blacks out the second, 0 blacks out both."""
     from lerobot_pocketdp3.envs import base
 
-    monkeypatch.setattr(base, "VIDEO_ENVS", 2)
+    env_class, _, task, _, _ = SUITES[suite]
+    build = next(base._video_builds)
+    envs = [
+        env_class(task, image_size=32, episode_length=3, use_pixels=False, video_build=build, video_envs=video_envs)
+        for _ in range(2)
+    ]
+    try:
+        rendered = [bool(e.reset(seed=1)[0]["pixels"].any()) for e in envs]
+        assert rendered == [video_envs >= 1, False]
+    finally:
+        for e in envs:
+            e.close()
+
+
+def test_video_envs_must_not_be_negative(suite):
+    env_class, config_class, task, _, _ = SUITES[suite]
+    with pytest.raises(ValueError, match=r"video_envs must be 0 or more, got self.video_envs=-1"):
+        config_class(task=task, video_envs=-1)
+    with pytest.raises(ValueError, match="video_envs must be 0 or more, got -2"):
+        env_class(task, use_pixels=False, video_build=0, video_envs=-2)
+
+
+def test_lerobot_vector_env_records_real_frames_from_the_first_envs(suite):
+    """Through LeRobot's own make_env, pixels off, ``--env.video_envs=2``: the frames LeRobot's evaluation records
+    (the first envs' ``render()``) are real RGB, the rest of the batch black."""
+    from lerobot.envs import make_env
+
     _, config_class, task, _, action_dim = SUITES[suite]
-    vec = make_env(config_class(task=task, episode_length=3, use_pixels=False, image_size=48), n_envs=3)[task][0]
+    vec = make_env(config_class(task=task, episode_length=3, use_pixels=False, image_size=48, video_envs=2), n_envs=3)[
+        task
+    ][0]
     try:
         vec.reset(seed=[0, 1, 2])
         vec.step(np.zeros((3, action_dim), dtype=np.float32))
@@ -247,3 +278,24 @@ def test_video_envs_cover_every_episode_lerobot_records():
     counts += [int(n) for n in re.findall(r"max_episodes_rendered = .*?else (\d+)", inspect.getsource(lerobot_eval))]
     assert len(counts) >= 2, counts
     assert max(counts) <= base.VIDEO_ENVS
+    train_counts = re.findall(r"max_episodes_rendered=(\d+)", inspect.getsource(lerobot_train))
+    assert [int(n) for n in train_counts] == [base.TRAIN_VIDEO_ENVS]
+
+
+def test_training_commands_render_rgb_only_for_the_videos_lerobot_train_records(tmp_path, monkeypatch):
+    """examples/train.sh and the benchmark drivers' lerobot-train pass ``--env.video_envs`` = TRAIN_VIDEO_ENVS (what
+    lerobot-train records, pinned above) when it evaluates; one that does not evaluate passes no env flag."""
+    import re
+
+    from benchmarks import success
+    from lerobot_pocketdp3.envs import TRAIN_VIDEO_ENVS
+
+    script = (Path(__file__).resolve().parents[2] / "examples" / "train.sh").read_text()
+    assert re.findall(r"--env\.video_envs=(\d+)", script) == [str(TRAIN_VIDEO_ENVS)]
+    commands = []
+    monkeypatch.setattr(success, "_run", lambda cmd, log: commands.append(cmd))  # no lerobot-train started
+    for eval_freq in (10, 0):
+        success.train("tiny", "assembly-v3", tmp_path, 10, 0, 8, tmp_path / "out", tmp_path / "log", eval_freq, 4)
+    with_evaluations, without = commands
+    assert f"--env.video_envs={TRAIN_VIDEO_ENVS}" in with_evaluations
+    assert not any(flag.startswith("--env.") for flag in without)

@@ -10,7 +10,7 @@ from lerobot_pocketdp3.envs.adroit import (  # noqa: E402
     AdroitPointCloudEnvFactory,
 )
 from lerobot_pocketdp3.envs.adroit_tasks import is_adroit_task  # noqa: E402
-from lerobot_pocketdp3.envs.base import RenderingUnavailableError  # noqa: E402
+from lerobot_pocketdp3.envs.base import TRAIN_VIDEO_ENVS, RenderingUnavailableError  # noqa: E402
 from lerobot_pocketdp3.envs.metaworld import (  # noqa: E402
     MetaWorldPointCloudEnv,
     MetaWorldPointCloudEnvConfig,
@@ -20,6 +20,7 @@ from lerobot_pocketdp3.envs.metaworld_tasks import TASKS, MetaWorldTask, get_tas
 
 __all__ = [
     "TASKS",
+    "TRAIN_VIDEO_ENVS",
     "AdroitPointCloudEnv",
     "AdroitPointCloudEnvConfig",
     "AdroitPointCloudEnvFactory",

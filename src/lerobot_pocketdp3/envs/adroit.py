@@ -191,7 +191,7 @@ class AdroitPointCloudEnv(base.PointCloudSimEnv):
     ) -> None:
         """``episode_length`` None: the task's. ``common``: the arguments every suite's env takes
         (:class:`~lerobot_pocketdp3.envs.base.PointCloudSimEnv`: ``n_points``, ``image_size``, ``fast_render``,
-        ``render_mode``, ``scene_stream``, ``scene_round``, ``video_build``)."""
+        ``render_mode``, ``scene_stream``, ``scene_round``, ``video_build``, ``video_envs``)."""
         self.row = get_task(task)
         self.success_rule = get_success_rule(success_rule)
         require_gymnasium_robotics()

@@ -72,17 +72,21 @@ GYM_NAMESPACE = "lerobot_pocketdp3"
 _FAST_RENDER_OFF_FLAGS = ("mjRND_SHADOW", "mjRND_REFLECTION")
 
 VIDEO_ENVS = 10
-"""How many envs of one build render the frames of LeRobot's evaluation videos when pixels are off: LeRobot records
-the first envs of a batch (lerobot-eval 10, lerobot-train's evaluations 4)."""
+"""How many envs of one build render the frames of LeRobot's evaluation videos when pixels are off, unless the config's
+``video_envs`` says otherwise: LeRobot records the first envs of a batch, lerobot-eval 10 of them."""
+
+TRAIN_VIDEO_ENVS = 4
+"""How many episodes of each evaluation lerobot-train records: the ``video_envs`` that renders no frame it drops."""
 
 _video_builds = itertools.count()
 _envs_per_video_build: Counter[int] = Counter()
 
 
-def _claim_video_frames(video_build: int) -> bool:
-    """Whether the next env of ``video_build`` built in this process is one of its first :data:`VIDEO_ENVS`."""
+def _claim_video_frames(video_build: int, video_envs: int | None) -> bool:
+    """Whether the next env of ``video_build`` built in this process is one of its first ``video_envs`` (None:
+    :data:`VIDEO_ENVS`)."""
     _envs_per_video_build[video_build] += 1
-    return _envs_per_video_build[video_build] <= VIDEO_ENVS
+    return _envs_per_video_build[video_build] <= (VIDEO_ENVS if video_envs is None else video_envs)
 
 
 class RenderingUnavailableError(RuntimeError):
@@ -269,6 +273,7 @@ class PointCloudSimEnv(gym.Env):
         scene_stream: SceneStream = EVAL_STREAM,
         scene_round: int = 0,
         video_build: int | None = None,
+        video_envs: int | None = None,
     ) -> None:
         """Checks the arguments every suite's env takes and sets its attributes, spaces and episode state.
 
@@ -283,10 +288,11 @@ class PointCloudSimEnv(gym.Env):
             scene_stream: "eval" (what LeRobot-built envs use) or "demo" (demonstration collection).
             scene_round: the evaluation round (:mod:`lerobot_pocketdp3.envs.scenes`).
             video_build: with ``use_pixels`` off, ``pixels`` anyway, for a LeRobot that records its videos from
-                the RGB observation (0.7): the first :data:`VIDEO_ENVS` envs built in this process with the same
+                the RGB observation (0.7): the first ``video_envs`` envs built in this process with the same
                 ``video_build`` render them, the others return black frames (the same shape and dtype), so that
                 a batch renders RGB only where LeRobot records it. Nothing else changes: the point cloud comes
                 from its own depth pass either way.
+            video_envs: how many envs of a ``video_build`` render RGB (None: :data:`VIDEO_ENVS`; 0: none).
         """
         scene_seed(0, scene_stream, scene_round)  # validates the stream name and the round
         for name, value in (("n_points", n_points), ("image_size", image_size)):
@@ -294,6 +300,8 @@ class PointCloudSimEnv(gym.Env):
                 raise ValueError(f"{name} must be positive, got {value}")
         if episode_length <= 0:
             raise ValueError(f"episode_length must be positive, got {episode_length}")
+        if video_envs is not None and video_envs < 0:
+            raise ValueError(f"video_envs must be 0 or more, got {video_envs}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         self.n_points = n_points
@@ -302,7 +310,7 @@ class PointCloudSimEnv(gym.Env):
         self._max_episode_steps = episode_length  # read by lerobot-eval
         self.use_pixels = use_pixels
         # which pixels this env returns: rendered, black or none
-        self._renders_rgb = use_pixels or (video_build is not None and _claim_video_frames(video_build))
+        self._renders_rgb = use_pixels or (video_build is not None and _claim_video_frames(video_build, video_envs))
         self._black_rgb: np.ndarray | None = None
         if video_build is not None and not self._renders_rgb:
             self._black_rgb = np.zeros((image_size, image_size, 3), dtype=np.uint8)
@@ -505,6 +513,11 @@ class PointCloudEnvConfig(EnvConfig):
     image_size: int = 128
     use_pixels: bool = False
     fast_render: bool = True
+    video_envs: int = VIDEO_ENVS
+    """With ``use_pixels`` off on LeRobot 0.7, how many envs of each evaluation batch render the RGB frames LeRobot
+    makes its videos from; the others return black frames (point clouds and results are the same either way).
+    lerobot-eval records 10 episodes, lerobot-train's evaluations :data:`TRAIN_VIDEO_ENVS`; 0 renders none. Earlier
+    LeRobots render their frames on demand and need no such count."""
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=_default_features_map)
 
@@ -516,6 +529,8 @@ class PointCloudEnvConfig(EnvConfig):
         for name in ("n_points", "image_size"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"env.{name} must be positive, got {getattr(self, name)}")
+        if self.video_envs < 0:
+            raise ValueError(f"env.video_envs must be 0 or more, got {self.video_envs=}")
         self.features[ACTION] = PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim(),))
         # FeatureType has no point-cloud member; LeRobot's dataset code also types it STATE.
         self.features["pointcloud"] = PolicyFeature(type=FeatureType.STATE, shape=(self.n_points, 3))
@@ -594,13 +609,13 @@ class PointCloudEnvConfig(EnvConfig):
         kwargs = self.gym_kwargs
         if "use_pixels" in kwargs and not kwargs["use_pixels"]:
             logger.info(
-                "%s: RGB rendered in the first %d envs of each batch, for LeRobot %s's evaluation videos (it "
-                "records them from the env's RGB observation); the others return black frames",
+                "%s: RGB rendered in the first %d envs of each batch (--env.video_envs), for LeRobot %s's "
+                "evaluation videos (it records them from the env's RGB observation); the others return black frames",
                 self.type,
-                VIDEO_ENVS,
+                self.video_envs,
                 compat.lerobot_version(),
             )
-            kwargs = {**kwargs, "video_build": next(_video_builds)}
+            kwargs = {**kwargs, "video_build": next(_video_builds), "video_envs": self.video_envs}
         return {
             "type": "gym",
             "task": tasks[0],

@@ -176,7 +176,7 @@ class MetaWorldPointCloudEnv(base.PointCloudSimEnv):
     ) -> None:
         """``common``: the arguments every suite's env takes (:class:`~lerobot_pocketdp3.envs.base.PointCloudSimEnv`:
         ``n_points``, ``image_size``, ``fast_render``, ``render_mode``, ``scene_stream``, ``scene_round``,
-        ``video_build``)."""
+        ``video_build``, ``video_envs``)."""
         self.row = get_task(task)
         self.task = self.task_description = self.row.name
         super().__init__(
