@@ -103,11 +103,79 @@ def test_rendering_unavailable_is_one_clear_error(suite, monkeypatch):
     def no_gl(*args, **kwargs):
         raise mujoco.FatalError("gladLoadGL error")
 
+    from lerobot_pocketdp3.envs import base
+
+    base.close_idle_simulations()  # no kept simulator: this env builds its own
     monkeypatch.setattr(mujoco, "Renderer", no_gl)
     env_class, _, task, _, _ = SUITES[suite]
     e = env_class(task)
     with pytest.raises(RenderingUnavailableError, match=r"MUJOCO_GL=.*gladLoadGL error.*MUJOCO_GL=egl.*libegl1"):
         e.reset(seed=0)
+
+
+def _random_episode(env, seed: int, steps: int = 12) -> list[dict[str, np.ndarray]]:
+    """Observations, rewards and success counts of ``steps`` seeded random actions from the scene ``seed``."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for _ in range(steps):
+        obs, reward, _, _, info = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
+        out.append({**obs, "reward": np.asarray(reward), "success_steps": np.asarray(info["success_steps"])})
+    return out
+
+
+def test_a_closed_envs_simulator_serves_the_next_env_of_its_settings_with_the_same_episodes(suite):
+    """A closed env leaves its simulator to the next env of the same settings in the process (LeRobot builds a new
+    batch for every evaluation): after another scene and other steps, it gives the episode a new simulator gives.
+    Other settings get their own simulator; close_idle_simulations frees the kept ones (their GL contexts)."""
+    from lerobot_pocketdp3.envs import base
+
+    env_class, _, task, _, _ = SUITES[suite]
+    make = lambda **kw: env_class(task, use_pixels=True, image_size=40, **kw)  # noqa: E731
+    base.close_idle_simulations()
+    new = make()
+    expected = _random_episode(new, seed=7)
+    new.close()
+    base.close_idle_simulations()
+    used = make()
+    _random_episode(used, seed=3, steps=20)
+    sim = used._sim
+    used.close()
+    assert used._sim is None and base._idle_simulations[used._sim_key()] == [sim]
+    other_settings = make(n_points=256)
+    other_settings.reset(seed=0)
+    assert other_settings._sim is not sim
+    kept = make()
+    got = _random_episode(kept, seed=7)
+    assert kept._sim is sim
+    for step, (a, b) in enumerate(zip(expected, got, strict=True)):
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"step {step}, {key}")
+    kept.close()
+    other_settings.close()
+    base.close_idle_simulations()
+    assert not any(base._idle_simulations.values()) and sim.camera.renderer._mjr_context is None
+
+
+def test_kept_simulators_stay_in_their_process_and_within_the_limit(suite, monkeypatch):
+    from lerobot_pocketdp3.envs import base
+
+    env_class, _, task, _, _ = SUITES[suite]
+    base.close_idle_simulations()
+    monkeypatch.setattr(base, "MAX_IDLE_SIMULATIONS", 1)
+    first, second = env_class(task, image_size=32), env_class(task, image_size=32)
+    for e in (first, second):
+        e.reset(seed=0)
+    kept, freed = first._sim, second._sim
+    first.close()
+    second.close()  # beyond the limit: freed at once
+    assert base._idle_simulations[first._sim_key()] == [kept] and freed.camera.renderer._mjr_context is None
+    real_pid = base.os.getpid()
+    monkeypatch.setattr(base.os, "getpid", lambda: real_pid + 1)  # as in a forked child
+    assert base._take_idle_simulation(first._sim_key()) is None
+    monkeypatch.undo()
+    base.close_idle_simulations()
 
 
 def test_dataset_features_match_the_observation(env):

@@ -205,7 +205,12 @@ class AdroitPointCloudEnv(base.PointCloudSimEnv):
         )
 
     def _make_sim(self) -> _AdroitSimulation:
-        return _AdroitSimulation(self.row, self.n_points, self.image_size, self.fast_render)
+        _, *settings = self._sim_settings()
+        return _AdroitSimulation(self.row, *settings)
+
+    def _sim_settings(self) -> tuple[Any, ...]:
+        """The task's name and :class:`_AdroitSimulation`'s other arguments."""
+        return (self.row.name, self.n_points, self.image_size, self.fast_render)
 
     def _reset_sim(self, sim: _AdroitSimulation, sim_seed: int) -> np.ndarray:
         raw_obs, _ = sim.env.reset(seed=sim_seed)

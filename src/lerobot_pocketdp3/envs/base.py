@@ -6,7 +6,10 @@ A suite (:mod:`.metaworld`, :mod:`.adroit`) supplies only what is its own: its t
 (a :class:`MujocoSimulation` with a :class:`MujocoCamera`), its expert and its success test. Its env subclasses
 :class:`PointCloudSimEnv` and adds ``_make_sim``, ``_reset_sim`` (the simulator's reset from the scene stream's
 seed) and ``step``. The simulator is built on the first reset, so an env can be pickled into a vector env's worker
-process before any simulator exists, and is rebuilt there.
+process before any simulator exists, and is rebuilt there. A closed env's simulator is kept for the next env of the
+same settings in the same process (LeRobot builds a new batch of envs for every evaluation; building a simulator and
+its renderer costs more than many steps): a reset sets every state an episode reads, so a kept simulator runs the
+same episodes as a new one.
 
 Each suite's ``EnvConfig`` subclasses :class:`PointCloudEnvConfig`, which builds the envs the way the installed
 LeRobot asks (:mod:`lerobot_pocketdp3.compat`): through ``sim_settings()`` (LeRobot 0.7: a Gymnasium env id that
@@ -20,6 +23,7 @@ do; Mesa's llvmpipe on a machine without a GPU). Where no GL backend works, the 
 
 from __future__ import annotations
 
+import atexit
 import importlib.util
 import itertools
 import logging
@@ -58,6 +62,7 @@ __all__ = [
     "PointCloudEnvFactory",
     "PointCloudSimEnv",
     "RenderingUnavailableError",
+    "close_idle_simulations",
     "import_mujoco",
     "register_suite_env",
     "rendering_error",
@@ -87,6 +92,45 @@ def _claim_video_frames(video_build: int, video_envs: int | None) -> bool:
     :data:`VIDEO_ENVS`)."""
     _envs_per_video_build[video_build] += 1
     return _envs_per_video_build[video_build] <= (VIDEO_ENVS if video_envs is None else video_envs)
+
+
+MAX_IDLE_SIMULATIONS = 64
+"""How many closed envs' simulators one process keeps for later envs (beyond it, a closed env's is freed)."""
+
+_idle_simulations: dict[tuple[Any, ...], list[MujocoSimulation]] = {}
+_idle_pid: int | None = None  # the process the kept simulators belong to (a forked child builds its own)
+
+
+def _take_idle_simulation(key: tuple[Any, ...]) -> MujocoSimulation | None:
+    """A kept simulator built with the settings ``key`` in this process, if any."""
+    if _idle_pid != os.getpid():
+        return None
+    kept = _idle_simulations.get(key)
+    return kept.pop() if kept else None
+
+
+def _keep_idle_simulation(key: tuple[Any, ...], sim: MujocoSimulation) -> None:
+    """Keeps a closed env's simulator for the next env of the same settings, or frees it when the process keeps
+    :data:`MAX_IDLE_SIMULATIONS` already."""
+    global _idle_pid
+    if _idle_pid != os.getpid():
+        _idle_simulations.clear()  # a forked child's copies: never used, never freed here
+        if _idle_pid is None:
+            atexit.register(close_idle_simulations)
+        _idle_pid = os.getpid()
+    if sum(map(len, _idle_simulations.values())) >= MAX_IDLE_SIMULATIONS:
+        sim.close()
+        return
+    _idle_simulations.setdefault(key, []).append(sim)
+
+
+def close_idle_simulations() -> None:
+    """Frees the simulators (and their GL contexts) that closed envs left for later envs in this process."""
+    if _idle_pid == os.getpid():
+        for kept in _idle_simulations.values():
+            while kept:
+                kept.pop().close()
+    _idle_simulations.clear()
 
 
 class RenderingUnavailableError(RuntimeError):
@@ -347,6 +391,10 @@ class PointCloudSimEnv(gym.Env):
         """The suite's simulator (built on first use, in the process that steps the env)."""
         raise NotImplementedError
 
+    def _sim_settings(self) -> tuple[Any, ...]:
+        """Everything :meth:`_make_sim` builds from (hashable): envs with the same settings share kept simulators."""
+        raise NotImplementedError
+
     def _reset_sim(self, sim: Any, sim_seed: int) -> np.ndarray:
         """Resets the simulator to the scene of ``sim_seed``; returns its own observation vector (the expert's)."""
         raise NotImplementedError
@@ -362,8 +410,11 @@ class PointCloudSimEnv(gym.Env):
 
     def _ensure_sim(self) -> Any:
         if self._sim is None:
-            self._sim = self._make_sim()
+            self._sim = _take_idle_simulation(self._sim_key()) or self._make_sim()
         return self._sim
+
+    def _sim_key(self) -> tuple[Any, ...]:
+        return (type(self), *self._sim_settings())
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -439,9 +490,11 @@ class PointCloudSimEnv(gym.Env):
         return features
 
     def close(self) -> None:
+        """Ends the env; its simulator is kept for the next env of the same settings in this process
+        (:func:`close_idle_simulations` frees those)."""
         if self._sim is not None:
-            self._sim.close()
-            self._sim = None
+            sim, self._sim = self._sim, None
+            _keep_idle_simulation(self._sim_key(), sim)
 
 
 @dataclass(frozen=True)

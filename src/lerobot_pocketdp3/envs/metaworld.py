@@ -201,7 +201,12 @@ class MetaWorldPointCloudEnv(base.PointCloudSimEnv):
             self.observation_space = spaces.Dict(obs)
 
     def _make_sim(self) -> _Simulation:
-        return _Simulation(self.row, self.n_points, self.image_size, self.use_pixels, self.fast_render, self.depth_size)
+        _, *settings = self._sim_settings()
+        return _Simulation(self.row, *settings)
+
+    def _sim_settings(self) -> tuple[Any, ...]:
+        """The task's name and :class:`_Simulation`'s other arguments."""
+        return (self.row.name, self.n_points, self.image_size, self.use_pixels, self.fast_render, self.depth_size)
 
     def _observe(self) -> dict[str, np.ndarray]:
         if not self.use_depth:
