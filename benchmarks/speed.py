@@ -299,17 +299,21 @@ class StageClock:
         return fn
 
 
-def run_eval(n_episodes: int, task: str, device: str, amp: bool, weights: str) -> dict:
-    """lerobot-eval's eval_policy with this worker's MetaWorld env and policy: wall time, stages, success."""
+def run_eval(n_episodes: int, task: str, device: str, amp: bool, weights: str, video_envs: int | None = None) -> dict:
+    """lerobot-eval's eval_policy with this worker's MetaWorld env and policy: wall time, stages, success.
+    ``video_envs``: the env's ``--env.video_envs`` (None: the revision's default). Every call builds its own
+    simulators (none kept from an earlier call)."""
     from lerobot.envs import make_env
     from lerobot.scripts.lerobot_eval import eval_policy
 
-    from lerobot_pocketdp3.envs import metaworld
+    from lerobot_pocketdp3.envs import base, metaworld
     from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
 
+    getattr(base, "close_idle_simulations", lambda: None)()  # a revision before kept simulators has none
     policy, same_weights = build_policy("tiny", device, weights)
     dev = torch.device(device)
-    cfg = metaworld.MetaWorldPointCloudEnvConfig(task=task, use_pixels=False)
+    extra = {} if video_envs is None else {"video_envs": video_envs}
+    cfg = metaworld.MetaWorldPointCloudEnvConfig(task=task, use_pixels=False, **extra)
     pre, post = make_pocketdp3_pre_post_processors(policy.config, dataset_stats=metaworld_like_stats())
     env_pre, env_post = cfg.get_env_processors()
     clock = StageClock()
@@ -548,11 +552,18 @@ def bench_episode(sides: Sides, n_chunks: int, rounds: int):
 
 
 def bench_eval(sides: Sides, n_episodes: int, task: str, amp: bool):
+    from lerobot_pocketdp3 import compat
+    from lerobot_pocketdp3.envs import TRAIN_VIDEO_ENVS
+
     kw = {"n_episodes": n_episodes, "task": task, "device": sides.device, "amp": amp, "weights": sides.weights("tiny")}
     results = {
         sides.base_name: sides.base.call("benchmarks.speed:run_eval", **kw),
         "new": sides.new.call("benchmarks.speed:run_eval", **kw),
     }
+    if compat.ENVS_FROM_SIM_SETTINGS:  # LeRobot 0.7 records its videos from the RGB observation
+        results[f"new, --env.video_envs={TRAIN_VIDEO_ENVS} (what lerobot-train's evaluations record)"] = sides.new.call(
+            "benchmarks.speed:run_eval", **kw, video_envs=TRAIN_VIDEO_ENVS
+        )
     sides.weights_shared &= all(r["same_weights"] for r in results.values())
     stages = list(dict.fromkeys(k for r in results.values() for k in r["stages_s"]))
     base_wall = results[sides.base_name]["wall_s"]
@@ -651,8 +662,8 @@ def _run(sides: Sides, args, device, amp: bool, quick: bool) -> tuple[str, dict]
         body += (
             f"\n\n### Evaluation: lerobot-eval's eval_policy, {n_episodes} episodes of {args.task} in one "
             "synchronous vector env, evaluation scenes from seed 1000, untrained tiny policy (every episode runs "
-            f"200 steps), {precision_name(amp)}, each revision with its own env and policy code\n\n"
-            + md_table(e_table[0], e_table[1:])
+            f"200 steps), {precision_name(amp)}, each revision with its own env and policy code, each row "
+            "building its own simulators\n\n" + md_table(e_table[0], e_table[1:])
         )
     data["same_weights"] = sides.weights_shared
     if not sides.weights_shared:
