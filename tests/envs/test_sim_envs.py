@@ -226,18 +226,17 @@ def test_vector_env_from_the_config_matches_its_features(suite):
         vec.close()
 
 
-def test_video_frames_render_rgb_in_the_first_envs_of_a_build_only(suite, monkeypatch):
-    """``video_build`` (pixels off, LeRobot 0.7's videos): the first VIDEO_ENVS envs of one build render the RGB a
+def test_video_frames_render_rgb_in_the_first_envs_of_a_build_only(suite):
+    """``video_build`` (pixels off, LeRobot 0.7's videos): the first ``video_envs`` envs of one build render the RGB a
     ``use_pixels`` env renders, the later ones return black frames of its shape, a new build starts over, and the
     point cloud is the same in every env as without pixels."""
     from lerobot_pocketdp3.envs import base
 
-    monkeypatch.setattr(base, "VIDEO_ENVS", 2)
     env_class, _, task, _, action_dim = SUITES[suite]
     make = lambda **kw: env_class(task, image_size=48, episode_length=5, **kw)  # noqa: E731
     build = next(base._video_builds)  # a build no other test made
-    first, second, third = (make(use_pixels=False, video_build=build) for _ in range(3))
-    next_build = make(use_pixels=False, video_build=next(base._video_builds))
+    first, second, third = (make(use_pixels=False, video_build=build, video_envs=2) for _ in range(3))
+    next_build = make(use_pixels=False, video_build=next(base._video_builds), video_envs=2)
     rendered, plain = make(use_pixels=True), make(use_pixels=False)
     envs = (first, second, third, next_build, rendered, plain)
     try:

@@ -87,11 +87,10 @@ _video_builds = itertools.count()
 _envs_per_video_build: Counter[int] = Counter()
 
 
-def _claim_video_frames(video_build: int, video_envs: int | None) -> bool:
-    """Whether the next env of ``video_build`` built in this process is one of its first ``video_envs`` (None:
-    :data:`VIDEO_ENVS`)."""
+def _claim_video_frames(video_build: int, video_envs: int) -> bool:
+    """Whether the next env of ``video_build`` built in this process is one of its first ``video_envs``."""
     _envs_per_video_build[video_build] += 1
-    return _envs_per_video_build[video_build] <= (VIDEO_ENVS if video_envs is None else video_envs)
+    return _envs_per_video_build[video_build] <= video_envs
 
 
 MAX_IDLE_SIMULATIONS = 64
@@ -317,7 +316,7 @@ class PointCloudSimEnv(gym.Env):
         scene_stream: SceneStream = EVAL_STREAM,
         scene_round: int = 0,
         video_build: int | None = None,
-        video_envs: int | None = None,
+        video_envs: int = VIDEO_ENVS,
     ) -> None:
         """Checks the arguments every suite's env takes and sets its attributes, spaces and episode state.
 
@@ -336,7 +335,7 @@ class PointCloudSimEnv(gym.Env):
                 ``video_build`` render them, the others return black frames (the same shape and dtype), so that
                 a batch renders RGB only where LeRobot records it. Nothing else changes: the point cloud comes
                 from its own depth pass either way.
-            video_envs: how many envs of a ``video_build`` render RGB (None: :data:`VIDEO_ENVS`; 0: none).
+            video_envs: how many envs of a ``video_build`` render RGB (0: none).
         """
         scene_seed(0, scene_stream, scene_round)  # validates the stream name and the round
         for name, value in (("n_points", n_points), ("image_size", image_size)):
@@ -344,7 +343,7 @@ class PointCloudSimEnv(gym.Env):
                 raise ValueError(f"{name} must be positive, got {value}")
         if episode_length <= 0:
             raise ValueError(f"episode_length must be positive, got {episode_length}")
-        if video_envs is not None and video_envs < 0:
+        if video_envs < 0:
             raise ValueError(f"video_envs must be 0 or more, got {video_envs}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
