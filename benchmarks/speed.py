@@ -11,7 +11,8 @@ parts:
    builds it) in the precision PocketDP3 chooses for the hardware (``--amp auto``: bf16 autocast where bf16 is
    native, else fp32; ``--amp true|false`` overrides), at batch 64 and 128, PocketDP3-tiny on synthetic normalised
    MetaWorld-shaped batches; also the new code with the dense backward (``pointnet_winners_backward=False``) and
-   with torch's looped AdamW (``optimizer_fused=False``), to show what each gives alone. The new code's FLOPs are
+   with torch's looped AdamW (``optimizer_fused=False``), and on a CPU with malloc left as it is
+   (``cpu_keep_freed_memory=False``, in a worker of its own), to show what each gives alone. The new code's FLOPs are
    counted (torch's FLOP counter over one step) and set against the CPU's nominal arithmetic peak in that precision.
 2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
    and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages, each
@@ -122,13 +123,23 @@ def training_flops_per_sample(policy, batch) -> float:
 
 class TrainingImpl:
     """One implementation's training step on a synthetic batch: the optimizer as lerobot-train builds it (its AdamW
-    preset on ``get_optim_params``). `dense` / `looped`: the new code with the dense backward / looped AdamW."""
+    preset on ``get_optim_params``). `dense` / `looped`: the new code with the dense backward / looped AdamW.
+    `keep_freed_memory=False`: the new code with malloc left as it is (``cpu_keep_freed_memory=False``; a process-wide
+    setting, so such an implementation needs a worker of its own)."""
 
     def __init__(
-        self, batch_size: int, device: str, amp: bool, weights: str, dense: bool = False, looped: bool = False
+        self,
+        batch_size: int,
+        device: str,
+        amp: bool,
+        weights: str,
+        dense: bool = False,
+        looped: bool = False,
+        keep_freed_memory: bool = True,
     ):
         self.device = torch.device(device)
-        self.policy, self.same_weights = build_policy("tiny", device, weights)
+        config = {} if keep_freed_memory else {"cpu_keep_freed_memory": False}
+        self.policy, self.same_weights = build_policy("tiny", device, weights, **config)
         if dense:
             self.policy.model.obs_encoder.pointcloud.winners_backward = False
         if looped:
@@ -352,7 +363,8 @@ class Sides:
     def __init__(
         self, baseline_rev: str, threads: int, device: str, weights_dir: Path, repo: Path = REPO_ROOT, cache=CACHE_DIR
     ):
-        self.device, self.weights_dir = device, weights_dir
+        self.device, self.weights_dir, self.threads = device, weights_dir, threads
+        self._plain: Worker | None = None
         self.base = Worker(baseline_rev, repo=repo, cache=cache)
         try:
             self.new = Worker(None)
@@ -368,9 +380,18 @@ class Sides:
         self.base_name = f"baseline ({self.base.label})"
         self.weights_shared = True
 
+    def plain(self) -> Worker:
+        """A second worker of the working tree, for implementations whose process-wide settings differ."""
+        if self._plain is None:
+            self._plain = Worker(None)
+            self._plain.call("benchmarks.speed:worker_setup", threads=self.threads, device=self.device)
+        return self._plain
+
     def close(self) -> None:
         self.base.close()
         self.new.close()
+        if self._plain is not None:
+            self._plain.close()
 
     def weights(self, variant: str) -> str:
         return str(self.weights_dir / f"{variant}.pt")
@@ -392,6 +413,8 @@ def bench_training(sides: Sides, batch_sizes, rounds: int, per_round: int, warmu
         impls["new"] = sides.make(sides.new, "TrainingImpl", **kw)
         impls["new, dense backward"] = sides.make(sides.new, "TrainingImpl", dense=True, **kw)
         impls["new, looped AdamW"] = sides.make(sides.new, "TrainingImpl", looped=True, **kw)
+        if sides.device == "cpu":
+            impls["new, malloc left as it is"] = sides.make(sides.plain(), "TrainingImpl", keep_freed_memory=False, **kw)
         for remote in impls.values():
             remote.call("steps", n=warmup)
         times = {k: [] for k in impls}

@@ -112,6 +112,11 @@ class PocketDP3Config(PreTrainedConfig):
             parameter tensors): the same update to float rounding (tests/benchmarks/test_speed.py), in less time per
             step (docs/benchmarks.md). lerobot-train's stock AdamW gets it through the parameter group that
             `get_optim_params` returns. False: torch's default.
+        cpu_keep_freed_memory: Training on a CPU, keep freed memory in the process for the next step (glibc's mmap
+            and trim thresholds raised at the first training batch, `lerobot_pocketdp3.allocator`) instead of
+            returning it to the OS and faulting it back in every step: the same numbers in less time per step
+            (docs/benchmarks.md); the process keeps its peak resident memory. Process-wide, set once, only where
+            glibc is the C library. False leaves malloc as it is.
         scheduler_name: diffusers learning-rate schedule name.
         scheduler_warmup_steps: Learning-rate warm-up steps.
         optimizer_grad_clip_norm: Gradient-norm clipping threshold that lerobot-train applies (0 disables it).
@@ -216,6 +221,7 @@ class PocketDP3Config(PreTrainedConfig):
     scheduler_warmup_steps: int = 500
     optimizer_grad_clip_norm: float = 10.0
     optimizer_fused: bool = True
+    cpu_keep_freed_memory: bool = True
 
     # Input checks.
     check_finite_every_step: bool = False

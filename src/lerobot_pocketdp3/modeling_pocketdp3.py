@@ -18,6 +18,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
+from .allocator import keep_freed_memory
 from .configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
 from .network.checks import FINITE_CHECK_TRAINING_BATCHES, check_action, check_observation
 from .network.inference import ChunkSampler
@@ -122,6 +123,8 @@ class PocketDP3Policy(PreTrainedPolicy):
         check_observation(batch, self.config, step_dims=2, check_finite=check_finite)
         check_action(batch, self.config, check_finite=check_finite)
         self._checked_training_batches += int(check_finite)
+        if self.config.cpu_keep_freed_memory and self.training and batch[ACTION].device.type == "cpu":
+            keep_freed_memory()  # once per process
         if generator is None:
             generator = self._training_generator(batch[ACTION].device)
         loss = self.model.compute_loss(batch, self.noise_scheduler, generator=generator)

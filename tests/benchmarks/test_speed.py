@@ -80,6 +80,34 @@ def test_no_grad_pass_gives_the_dense_max_pool(n_points, batch_size):
         assert torch.equal(indices[positive], expected.indices[positive])
 
 
+@pytest.mark.parametrize("case", ["ties", "nan", "inf"])
+@pytest.mark.parametrize("dtype", [None, torch.bfloat16])
+def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype):
+    """The CPU winner search (amax, then the first point equal to it) picks torch.max's arg-max point for every
+    positive channel, each winner once and in order, also with exactly tied points (duplicated points, the first
+    kept), and a NaN or an inf feature (taken by torch.max's arg-max, as the dense path)."""
+    enc = _policy(n_points=512).model.obs_encoder.pointcloud
+    enc.CPU_CHUNK_POINTS = 1024  # two clouds per chunk: the chunks' offsets are part of the check
+    config = make_config(n_points=512)
+    points = make_batch(config, 6)["observation.pointcloud"].flatten(0, 1)[..., : config.point_channels].clone()
+    points[:, 300:340] = points[:, 10:50]  # exact ties: the same features at two points of each cloud
+    points[:, 500] = points[:, 5]
+    if case == "nan":
+        points[3, 7, 0] = float("nan")  # every channel of that cloud becomes NaN
+    if case == "inf":
+        points[4, 9, 1] = float("inf")
+    with torch.no_grad(), torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
+        expected = torch.max(enc.point_mlp(points), dim=-2)
+        positive, winners, slots = enc._winners_no_grad(points)
+    assert torch.equal(positive, ~(expected.values <= 0))
+    n = points.shape[1]
+    want = expected.indices + n * torch.arange(points.shape[0]).unsqueeze(1)
+    assert torch.equal(winners[slots][positive], want[positive])
+    assert torch.equal(winners, torch.unique(want[positive]))  # each winner once, sorted, no others
+    tied = ((expected.indices >= 10) & (expected.indices < 50)) | (expected.indices == 5)
+    assert tied[positive].any()  # some channel's maximum is at a tied point: the tie rule is exercised
+
+
 # Tolerances. fp32: the loss is the same number and the gradients differ only by the summation order of the
 # weight gradients (relative 1e-5). bf16 autocast: the weight gradients are bf16 matrix products over other
 # rows (the winners, padded to fixed shapes), so they differ from today's bf16 ones by bf16 rounding (measured

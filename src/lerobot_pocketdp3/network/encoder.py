@@ -101,15 +101,16 @@ class PointCloudEncoder(nn.Module):
         into the B * N points of the points that hold some positive channel's maximum, each once; slots (B, C'):
         for each positive channel, the row in `winners` of a point holding its maximum (0 where not positive).
 
-        Per chunk of clouds the maxima come from `amax` (cheaper than `torch.max` with indices on a CPU); a
-        point is a winner where some channel equals its maximum, `(x - max).amax(channels) >= 0`; the
-        winners' rows are then matched to their channels exactly (the same float tensor on both sides). Of tied
-        points the first is kept, as `torch.max` keeps it. A chunk with NaN or inf features takes `torch.max`'s
-        arg-max instead, so that they reach the loss as in the dense path.
+        Per chunk of clouds the maxima come from `amax` (torch's arg-max reduction over the points is ten times
+        slower on a CPU), and each channel's arg-max is the first point whose value equals its maximum (the same
+        float on both sides, so the test is exact; of tied points the first, as `torch.max` picks it): the
+        largest of the points' reversed positions where the value equals the maximum. A chunk with NaN
+        features takes `torch.max`'s arg-max instead, so that they reach the loss as in the dense path.
         """
         b, n = points.shape[:2]
         clouds_per_chunk = max(1, self.CPU_CHUNK_POINTS // n)
         layers = list(self.point_mlp)
+        reversed_positions = torch.arange(n, 0, -1, dtype=torch.float32).view(1, n, 1)  # n - i at point i, exact
         positive, winners, slots = [], [], []
         found = 0
         with torch.no_grad():
@@ -121,28 +122,19 @@ class PointCloudEncoder(nn.Module):
                         x = x.relu_()
                 bc, _, width = x.shape
                 maxima = x.amax(dim=1)  # (bc, C')
-                # (the count of a nonzero, not a scalar read-back: this CPU path uses nonzero anyway)
-                if (~torch.isfinite(maxima)).view(-1).nonzero().numel() == 0:
-                    pos = maxima > 0
-                    bar = torch.where(pos, maxima, torch.inf)  # a non-positive channel has no winner
-                    rows = ((x - bar.unsqueeze(1)).amax(dim=2) >= 0).view(-1).nonzero().squeeze(1)  # (k,) in bc * n
-                    cloud = rows // n
-                    holds = x.view(-1, width)[rows] == maxima[cloud]  # (k, C'): the row holds the channel's maximum
-                    row, channel = (holds & pos[cloud]).nonzero(as_tuple=True)
-                    # the first tied point, as torch.max picks it (ties are common under bf16 autocast)
-                    slot = (
-                        torch.zeros(bc * width, dtype=torch.long)
-                        .scatter_reduce_(
-                            0, cloud[row] * width + channel, row + found, reduce="amin", include_self=False
-                        )
-                        .view(bc, width)
-                    )
-                else:  # NaN or inf features: torch.max's arg-max, which carries them into the loss as the dense path
-                    pos = ~(maxima <= 0)
+                if not bool(maxima.isnan().any()):  # a CPU tensor: no device to wait for
+                    at_max = x == maxima.unsqueeze(1)  # (bc, N, C')
+                    indices = n - torch.where(at_max, reversed_positions, 0).amax(dim=1).long()
+                else:  # torch.max's arg-max, which carries NaN into the loss as the dense path does
                     _, indices = torch.max(x, dim=1)  # (bc, C')
-                    flat = (indices + n * torch.arange(bc)[:, None]).reshape(-1)
-                    rows = torch.unique(flat)  # sorted
-                    slot = (torch.searchsorted(rows, flat) + found).view(bc, width)
+                pos = ~(maxima <= 0)  # > 0, and NaN, which must reach the loss
+                # the positive channels' arg-max points, each once and in order, and each channel's rank among them
+                flat = indices + n * torch.arange(bc).unsqueeze(1)  # (bc, C') into the chunk's bc * n points
+                wins = torch.zeros(bc * n, dtype=torch.bool)
+                wins[flat[pos]] = True
+                rows = wins.nonzero().squeeze(1)  # (k,) sorted
+                rank = wins.cumsum(0) - 1
+                slot = torch.where(pos, rank[flat] + found, 0)
                 positive.append(pos)
                 winners.append(rows + first * n)
                 slots.append(slot)
