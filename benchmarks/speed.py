@@ -414,7 +414,9 @@ def bench_training(sides: Sides, batch_sizes, rounds: int, per_round: int, warmu
         impls["new, dense backward"] = sides.make(sides.new, "TrainingImpl", dense=True, **kw)
         impls["new, looped AdamW"] = sides.make(sides.new, "TrainingImpl", looped=True, **kw)
         if sides.device == "cpu":
-            impls["new, malloc left as it is"] = sides.make(sides.plain(), "TrainingImpl", keep_freed_memory=False, **kw)
+            impls["new, malloc left as it is"] = sides.make(
+                sides.plain(), "TrainingImpl", keep_freed_memory=False, **kw
+            )
         for remote in impls.values():
             remote.call("steps", n=warmup)
         times = {k: [] for k in impls}

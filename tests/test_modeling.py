@@ -65,8 +65,8 @@ def test_policy_without_state_feature():
 
 def test_loss_falls_when_overfitting_a_tiny_batch():
     policy = make_policy(use_ema=False)
-    first, last = overfit_losses(policy, steps=150)
-    assert last < 0.25 * first, (first, last)
+    first, last = overfit_losses(policy, steps=120)
+    assert last < 0.25 * first, (first, last)  # measured 0.07 at 120 steps (0.23 at 100)
 
 
 def test_loss_ignores_padded_actions():

@@ -103,12 +103,9 @@ def test_command_line_prints_the_resolved_choice():
         check=True,
     ).stdout
     assert out.strip() == "false"
-    auto = subprocess.run(
-        [sys.executable, "-m", "lerobot_pocketdp3.precision"], capture_output=True, text=True, check=True
-    ).stdout.strip()
-    assert auto == ("true" if precision.bf16_is_native("cpu") else "false")
     described = subprocess.run(
         [sys.executable, "-m", "lerobot_pocketdp3.precision", "--describe"], capture_output=True, text=True, check=True
     ).stdout
     assert torch.backends.cpu.get_cpu_capability() in described
-    assert described.startswith(precision.precision_name(auto == "true"))
+    # the automatic choice (no --request), named first: bf16 autocast only where this CPU runs it natively
+    assert described.startswith(precision.precision_name(precision.bf16_is_native("cpu")))

@@ -41,11 +41,12 @@ def test_shapes_and_clipped_samples(denoiser, batch_size):
     assert chunk.shape == (batch_size, 8, 4) and chunk.abs().max() <= 1.0
 
 
-@pytest.mark.parametrize("denoiser", ["mlp", "unet"])
-def test_loss_falls_when_overfitting_a_tiny_batch(denoiser):
+# steps: the MLP reaches 0.43-0.45 of its first losses by step 40-60 and stays there; the U-Net 0.15 at 80 (0.40 at 60)
+@pytest.mark.parametrize("denoiser,steps", [("mlp", 60), ("unet", 80)])
+def test_loss_falls_when_overfitting_a_tiny_batch(denoiser, steps):
     torch.manual_seed(0)
     policy = PocketDP3Policy(make_config(denoiser=denoiser, use_ema=False))
-    first, last = overfit_losses(policy, steps=120)
+    first, last = overfit_losses(policy, steps=steps)
     assert last < 0.5 * first, (first, last)
 
 
