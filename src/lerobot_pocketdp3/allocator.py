@@ -5,8 +5,8 @@ and the top of the heap is trimmed once more than the trim threshold is free the
 allocates its activations and gradients (megabytes each) every step, so under the default, self-adjusting
 thresholds the process maps them back in page by page, tens of thousands of page faults a step, each costing
 microseconds (more inside a virtual machine). With the mmap threshold set to `MMAP_THRESHOLD` and trimming
-off, freed blocks stay in the heap and the next step reuses them: the process keeps the memory of its largest
-step (its peak resident size, which it needed anyway) instead of handing it back between steps.
+off, freed blocks stay in the heap and the next step reuses them: the process keeps its high-water mark (for
+a training loop, the memory of its largest step, which it needed anyway) instead of handing it back between steps.
 
 glibc's two thresholds must change together: raising only one stops the other from adjusting itself and makes
 things worse, so the trim threshold is set only where the mmap threshold was accepted. Elsewhere (macOS, musl,
@@ -26,7 +26,8 @@ logger = logging.getLogger(__name__)
 MMAP_THRESHOLD = 1 << 30
 """Blocks up to 1 GiB come from the heap (and are kept there when freed); larger ones are still mapped."""
 FALLBACK_MMAP_THRESHOLD = 32 << 20
-"""The largest value every 64-bit glibc accepts, tried where `MMAP_THRESHOLD` is refused."""
+"""glibc's documented upper bound of its self-adjusting threshold on 64-bit systems, tried where `MMAP_THRESHOLD` is
+refused."""
 TRIM_THRESHOLD = (1 << 31) - 1
 """Free memory at the top of the heap up to 2 GiB is kept: in effect, no trimming."""
 

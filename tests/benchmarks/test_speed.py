@@ -85,7 +85,7 @@ def test_no_grad_pass_gives_the_dense_max_pool(n_points, batch_size):
 def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype):
     """The CPU winner search (amax, then the first point equal to it) picks torch.max's arg-max point for every
     positive channel, each winner once and in order, also with exactly tied points (duplicated points, the first
-    kept), and a NaN or an inf feature (taken by torch.max's arg-max, as the dense path)."""
+    kept), a NaN feature (taken by torch.max's arg-max, as the dense path) and an inf one (equal to its maximum)."""
     enc = _policy(n_points=512).model.obs_encoder.pointcloud
     enc.CPU_CHUNK_POINTS = 1024  # two clouds per chunk: the chunks' offsets are part of the check
     config = make_config(n_points=512)
