@@ -19,8 +19,14 @@ venv:
 demo: venv
 	@PATH="$(abspath $(BIN)):$$PATH" TASK=$(TASK) OUT=$(OUT) examples/demo.sh
 
+# Two pytest workers, one test file each at a time (a file's fixtures are built once): most tests wait on
+# lerobot-train / lerobot-eval subprocesses that start single-threaded, so two overlap well even on 2 cores.
+# TEST_WORKERS=0 runs in one process; the slowest tests are listed at the end.
+TEST_WORKERS ?= 2
+PYTEST_FLAGS = -q --durations=15 $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+
 test: venv
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest $(PYTEST_FLAGS) tests
 
 # The oldest supported LeRobot: config, policy, processors and the Hub, both env types, lerobot-train with
 # evaluation and lerobot-eval (MetaWorld, Adroit, depth).
@@ -31,7 +37,7 @@ CORE_TESTS ?= tests/test_configuration.py tests/test_recipes.py tests/test_model
 	tests/envs/test_metaworld_eval.py tests/envs/test_metaworld_depth.py
 test-oldest:
 	@tools/bootstrap_venv.sh $(OLDEST_VENV) "$(OLDEST_LEROBOT)"
-	$(OLDEST_VENV)/bin/python -m pytest -q $(CORE_TESTS)
+	$(OLDEST_VENV)/bin/python -m pytest $(PYTEST_FLAGS) $(CORE_TESTS)
 
 # Speed and size, each against its baseline in the same run (about 30 min on 2 CPU cores; DEVICE=cuda on a GPU).
 DEVICE ?= cpu
