@@ -11,9 +11,10 @@ parts:
    builds it) in the precision PocketDP3 chooses for the hardware (``--amp auto``: bf16 autocast where bf16 is
    native, else fp32; ``--amp true|false`` overrides), at batch 64 and 128, PocketDP3-tiny on synthetic normalised
    MetaWorld-shaped batches; also the new code with the dense backward (``pointnet_winners_backward=False``) and
-   with torch's looped AdamW (``optimizer_fused=False``), and on a CPU with malloc left as it is
-   (``cpu_keep_freed_memory=False``, in a worker of its own), to show what each gives alone. The new code's FLOPs are
-   counted (torch's FLOP counter over one step) and set against the CPU's nominal arithmetic peak in that precision.
+   with torch's looped AdamW (``optimizer_fused=False``), and on a CPU with the compiled winner search
+   (``pointnet_winner_search="compile"``, an option) and with malloc left as it is (``cpu_keep_freed_memory=False``,
+   in a worker of its own), to show what each gives alone. The new code's FLOPs are counted (torch's FLOP counter
+   over one step) and set against the CPU's nominal arithmetic peak in that precision.
 2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
    and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages, each
    revision through its own depth -> points path; plus the new code with ``fps_search_height=4`` (the FPS search on
@@ -125,7 +126,8 @@ class TrainingImpl:
     """One implementation's training step on a synthetic batch: the optimizer as lerobot-train builds it (its AdamW
     preset on ``get_optim_params``). `dense` / `looped`: the new code with the dense backward / looped AdamW.
     `keep_freed_memory=False`: the new code with malloc left as it is (``cpu_keep_freed_memory=False``; a process-wide
-    setting, so such an implementation needs a worker of its own)."""
+    setting, so such an implementation needs a worker of its own). `compiled_search`: the new code with
+    ``pointnet_winner_search="compile"`` (compiled in the warm-up steps)."""
 
     def __init__(
         self,
@@ -136,9 +138,12 @@ class TrainingImpl:
         dense: bool = False,
         looped: bool = False,
         keep_freed_memory: bool = True,
+        compiled_search: bool = False,
     ):
         self.device = torch.device(device)
         config = {} if keep_freed_memory else {"cpu_keep_freed_memory": False}
+        if compiled_search:
+            config["pointnet_winner_search"] = "compile"
         self.policy, self.same_weights = build_policy("tiny", device, weights, **config)
         if dense:
             self.policy.model.obs_encoder.pointcloud.winners_backward = False
@@ -414,6 +419,7 @@ def bench_training(sides: Sides, batch_sizes, rounds: int, per_round: int, warmu
         impls["new, dense backward"] = sides.make(sides.new, "TrainingImpl", dense=True, **kw)
         impls["new, looped AdamW"] = sides.make(sides.new, "TrainingImpl", looped=True, **kw)
         if sides.device == "cpu":
+            impls["new, compiled winner search"] = sides.make(sides.new, "TrainingImpl", compiled_search=True, **kw)
             impls["new, malloc left as it is"] = sides.make(
                 sides.plain(), "TrainingImpl", keep_freed_memory=False, **kw
             )
@@ -428,7 +434,7 @@ def bench_training(sides: Sides, batch_sizes, rounds: int, per_round: int, warmu
         peak, how = cpu_peak_gflops(amp, threads) if sides.device == "cpu" else (None, "")
         for name, ts in times.items():
             med = statistics.median(ts)
-            gflops = flops * bs / med / 1e9 if name == "new" else None
+            gflops = flops * bs / med / 1e9 if name in ("new", "new, compiled winner search") else None
             data[f"bs{bs}_{name}"] = {
                 "batch_size": bs,
                 "step": summarize(ts),

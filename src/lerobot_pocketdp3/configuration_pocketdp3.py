@@ -63,6 +63,12 @@ class PocketDP3Config(PreTrainedConfig):
             gradient to). False runs autograd over all points (the official code's way). On a CPU the unique
             winners are recomputed (finding them takes a `nonzero`); on other devices, which that would stall
             with a device-to-host sync, one row per channel is recomputed instead (fixed shapes, no sync).
+        pointnet_winner_search: How the winners-only backward finds the winning points on a CPU: "eager" (default)
+            op by op; "compile" as a torch.compile program (Inductor, C++ wrapper) that fuses the per-point MLP's
+            LayerNorms and ReLUs with the max reductions, compiled at the first training batch for each chunk
+            shape (seconds; a C++ compiler), then faster per step (docs/benchmarks.md). The same winners, hence the
+            same loss and gradients, except between points whose values differ by float rounding. Read only when
+            training on a CPU with `pointnet_winners_backward`.
         denoiser: "mixer" (the Diffusion Mixer, PocketDP3 itself), or one of the paper's ablation denoisers at the
             same parameter budget: "mlp" (Vanilla-MLP: channel MLPs with FiLM, no residuals, no temporal mixing)
             or "unet" (Vanilla-UNet: DP3's conditional 1-D U-Net with narrower channels). See
@@ -178,6 +184,7 @@ class PocketDP3Config(PreTrainedConfig):
     encoder_output_dim: int = 64
     state_mlp_dims: tuple[int, ...] = (64, 64)
     pointnet_winners_backward: bool = True
+    pointnet_winner_search: Literal["eager", "compile"] = "eager"
 
     # Denoiser: the Diffusion Mixer, or an ablation baseline.
     denoiser: Literal["mixer", "mlp", "unet"] = "mixer"
@@ -303,6 +310,10 @@ class PocketDP3Config(PreTrainedConfig):
             raise ValueError(
                 f"`num_inference_steps` must be at most `num_train_timesteps`, got "
                 f"{self.num_inference_steps=}, {self.num_train_timesteps=}"
+            )
+        if self.pointnet_winner_search not in ("eager", "compile"):
+            raise ValueError(
+                f"`pointnet_winner_search` must be 'eager' or 'compile', got {self.pointnet_winner_search=}"
             )
         if self.inference_backend not in ("eager", "compile"):
             raise ValueError(f"`inference_backend` must be 'eager' or 'compile', got {self.inference_backend=}")

@@ -82,11 +82,13 @@ def test_no_grad_pass_gives_the_dense_max_pool(n_points, batch_size):
 
 @pytest.mark.parametrize("case", ["ties", "nan", "inf"])
 @pytest.mark.parametrize("dtype", [None, torch.bfloat16])
-def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype):
-    """The CPU winner search (amax, then the first point equal to it) picks torch.max's arg-max point for every
-    positive channel, each winner once and in order, also with exactly tied points (duplicated points, the first
-    kept), a NaN feature (taken by torch.max's arg-max, as the dense path) and an inf one (equal to its maximum)."""
-    enc = _policy(n_points=512).model.obs_encoder.pointcloud
+@pytest.mark.parametrize("search", ["eager", pytest.param("compile", marks=pytest.mark.slow)])
+def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype, search):
+    """The CPU winner search (amax, then the first point equal to it), eager or compiled, picks torch.max's arg-max
+    point for every positive channel, each winner once and in order, also with exactly tied points (duplicated
+    points, the first kept), a NaN feature (taken by torch.max's arg-max, as the dense path) and an inf one (equal to
+    its maximum)."""
+    enc = _policy(n_points=512, pointnet_winner_search=search).model.obs_encoder.pointcloud
     enc.CPU_CHUNK_POINTS = 1024  # two clouds per chunk: the chunks' offsets are part of the check
     config = make_config(n_points=512)
     points = make_batch(config, 6)["observation.pointcloud"].flatten(0, 1)[..., : config.point_channels].clone()
@@ -147,6 +149,30 @@ def test_training_step_matches_today(n_points, batch_size, chunk_points, precisi
         assert dist_new <= 1.25 * dist_old + 0.01, (name, dist_new, dist_old)
         gap = max(gap, dist_old)
     assert gap > 1e-2, gap  # today's bf16 gradients are themselves this far from fp32
+
+
+@pytest.mark.slow
+def test_compiled_winner_search_gives_todays_training_step_and_reads_the_weights():
+    """`pointnet_winner_search="compile"`: today's loss and gradients; after an in-place change of the weights (as
+    an optimizer step makes) the compiled search finds the eager search's new winners, not the old ones."""
+    case = "train/512_8"
+    new = _policy(n_points=512, pointnet_winner_search="compile")
+    loss, grads = loss_and_grads(new, _saved_batch(case), None)
+    np.testing.assert_allclose(loss.item(), SAVED[f"{case}/fp32/loss"], rtol=1e-6, atol=0)
+    _assert_grads_match(grads, _saved_grads(case, "fp32"))
+    enc = new.model.obs_encoder.pointcloud
+    points = _saved_batch(case)["observation.pointcloud"].flatten(0, 1)
+    before = enc._winners_no_grad(points)[1]
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in enc.point_mlp.parameters():
+            p.add_(0.5 * torch.randn(p.shape, generator=g))
+    got = enc._winners_no_grad(points)
+    enc.winner_search = "eager"
+    want = enc._winners_no_grad(points)
+    for a, b in zip(got, want, strict=True):
+        assert torch.equal(a, b)
+    assert got[1].shape != before.shape or not torch.equal(got[1], before)  # the new weights moved the winners
 
 
 def test_gradient_sketch_sees_a_wrong_gradient():

@@ -107,20 +107,25 @@ def test_changed_weights_are_seen_by_the_compiled_program(policies):
     compiled.load_state_dict(eager.state_dict())
 
 
-def test_unknown_backend_is_one_error():
-    with pytest.raises(ValueError, match="`inference_backend` must be 'eager' or 'compile'"):
-        make_config(inference_backend="onnx")
+@pytest.mark.parametrize("setting", ["inference_backend", "pointnet_winner_search"])
+def test_unknown_backend_is_one_error(setting):
+    with pytest.raises(ValueError, match=f"`{setting}` must be 'eager' or 'compile', got self.{setting}='onnx'"):
+        make_config(**{setting: "onnx"})
 
 
 @pytest.mark.slow
-def test_no_compiler_is_one_clear_error(monkeypatch):
-    """What a machine without a C++ compiler gets: one error that names the eager fallback."""
+@pytest.mark.parametrize("setting", ["inference_backend", "pointnet_winner_search"])
+def test_no_compiler_is_one_clear_error(setting):
+    """What a machine without a C++ compiler gets from either compiled path (inference; the training step's winner
+    search): one error that names the eager fallback."""
     import torch._inductor.config as inductor_config
 
-    monkeypatch.setattr(inductor_config.cpp, "cxx", ("/nonexistent/bin/g++",))
-    monkeypatch.setattr(inductor_config, "fx_graph_cache", False)
     torch._dynamo.reset()
-    policy = PocketDP3Policy(make_config(inference_backend="compile", n_points=32)).eval()
-    with pytest.raises(RuntimeError, match="could not compile for cpu.*--policy.inference_backend=eager"):
-        policy.predict_action_chunk(make_batch(policy.config, batch_size=1, with_action=False))
+    policy = PocketDP3Policy(make_config(n_points=32, **{setting: "compile"}))
+    with inductor_config.patch({"cpp.cxx": ("/nonexistent/bin/g++",), "fx_graph_cache": False}):
+        with pytest.raises(RuntimeError, match=f"could not compile for cpu.*--policy.{setting}=eager"):
+            if setting == "inference_backend":
+                policy.eval().predict_action_chunk(make_batch(policy.config, batch_size=1, with_action=False))
+            else:
+                policy.train().forward(make_batch(policy.config, batch_size=2))
     torch._dynamo.reset()

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from ..configuration_pocketdp3 import PocketDP3Config
+from .compiled import call_compiled, compile_static
 
 
 class PointCloudEncoder(nn.Module):
@@ -22,10 +23,19 @@ class PointCloudEncoder(nn.Module):
     winning points only (each appears once), whose features are pooled by gathering. Max-pooling sends each
     channel's gradient to its one arg-max point, so the points that win no channel get no gradient: the
     loss and every gradient are those of the dense path (`winners_backward=False`), up to float rounding,
-    with the backward pass on the winning points only (at most one per channel).
+    with the backward pass on the winning points only (at most one per channel). With `winner_search="compile"`
+    the search pass over all points runs on a CPU as one torch.compile program per chunk shape (LayerNorm, ReLU
+    and the max reductions fused): the same winners, except between points whose values differ by float rounding.
     """
 
-    def __init__(self, in_channels: int, hidden_dims: tuple[int, ...], out_dim: int, winners_backward: bool = True):
+    def __init__(
+        self,
+        in_channels: int,
+        hidden_dims: tuple[int, ...],
+        out_dim: int,
+        winners_backward: bool = True,
+        winner_search: str = "eager",
+    ):
         super().__init__()
         layers: list[nn.Module] = []
         width = in_channels
@@ -35,6 +45,7 @@ class PointCloudEncoder(nn.Module):
         self.point_mlp = nn.Sequential(*layers)
         self.projection = nn.Sequential(nn.Linear(width, out_dim), nn.LayerNorm(out_dim))
         self.winners_backward = winners_backward
+        self.winner_search = winner_search
 
     CPU_CHUNK_POINTS = 4096
     WINNER_BUCKET = 1024
@@ -67,13 +78,8 @@ class PointCloudEncoder(nn.Module):
             pooled = [self._max_pool_no_grad(chunk, with_indices) for chunk in chunks]
             values = torch.cat([v for v, _ in pooled])
             return values, torch.cat([i for _, i in pooled]) if with_indices else None
-        layers = list(self.point_mlp)
         with torch.no_grad():
-            x = points
-            for i in range(0, len(layers), 3):
-                x = layers[i + 1](layers[i](x))  # Linear, LayerNorm
-                if i + 3 < len(layers):
-                    x = x.relu_()
+            x = _point_features(self.point_mlp, points)
             if not with_indices:
                 return x.amax(dim=-2).relu_(), None  # (B, C')
             values, indices = torch.max(x, dim=-2)  # (B, C')
@@ -109,25 +115,23 @@ class PointCloudEncoder(nn.Module):
         """
         b, n = points.shape[:2]
         clouds_per_chunk = max(1, self.CPU_CHUNK_POINTS // n)
-        layers = list(self.point_mlp)
         reversed_positions = torch.arange(n, 0, -1, dtype=torch.float32).view(1, n, 1)  # n - i at point i, exact
         positive, winners, slots = [], [], []
         found = 0
         with torch.no_grad():
             for first in range(0, b, clouds_per_chunk):
-                x = points[first : first + clouds_per_chunk]
-                for i in range(0, len(layers), 3):
-                    x = layers[i + 1](layers[i](x))  # Linear, LayerNorm
-                    if i + 3 < len(layers):
-                        x = x.relu_()
-                bc, _, width = x.shape
-                maxima = x.amax(dim=1)  # (bc, C')
+                chunk = points[first : first + clouds_per_chunk]
+                bc = chunk.shape[0]
+                if self.winner_search == "compile":
+                    maxima, indices = call_compiled(
+                        _compiled_search(), "pointnet_winner_search", self.point_mlp, chunk, reversed_positions
+                    )
+                else:
+                    maxima, indices = _maxima_and_first_arg_max(self.point_mlp, chunk, reversed_positions)
                 # (the count of a nonzero, not a scalar read-back, which tests/test_modeling_sync.py counts as a sync)
-                if maxima.isnan().view(-1).nonzero().numel() == 0:
-                    at_max = x == maxima.unsqueeze(1)  # (bc, N, C')
-                    indices = n - torch.where(at_max, reversed_positions, 0).amax(dim=1).long()
-                else:  # torch.max's arg-max, which carries NaN into the loss as the dense path does
-                    _, indices = torch.max(x, dim=1)  # (bc, C')
+                if maxima.isnan().view(-1).nonzero().numel() != 0:
+                    # torch.max's arg-max, which carries NaN into the loss as the dense path does
+                    _, indices = torch.max(_point_features(self.point_mlp, chunk), dim=1)  # (bc, C')
                 pos = ~(maxima <= 0)  # > 0, and NaN, which must reach the loss
                 # the positive channels' arg-max points, each once and in order, and each channel's rank among them
                 flat = indices + n * torch.arange(bc).unsqueeze(1)  # (bc, C') into the chunk's bc * n points
@@ -153,6 +157,37 @@ class PointCloudEncoder(nn.Module):
         rows = torch.gather(points, 1, indices.unsqueeze(-1).expand(b, indices.shape[1], c))  # (B, C', C)
         features = self.point_mlp(rows)  # (B, C', C')
         return torch.diagonal(features, dim1=1, dim2=2)  # (B, C'): channel j of the row of channel j's winner
+
+
+def _point_features(point_mlp: nn.Sequential, x: Tensor) -> Tensor:
+    """The per-point MLP without autograd, its ReLUs in place: (B, N, C) -> (B, N, C') before the last ReLU."""
+    layers = list(point_mlp)
+    for i in range(0, len(layers), 3):
+        x = layers[i + 1](layers[i](x))  # Linear, LayerNorm
+        if i + 3 < len(layers):
+            x = x.relu_()
+    return x
+
+
+def _maxima_and_first_arg_max(point_mlp: nn.Sequential, points: Tensor, reversed_positions: Tensor):
+    """points (B, N, C) -> each channel's maximum over the points (B, C') and its first arg-max (B, C'), before the
+    last ReLU; `reversed_positions` (1, N, 1) float32 holds N - i at point i."""
+    x = _point_features(point_mlp, points)
+    maxima = x.amax(dim=1)  # (B, C')
+    at_max = x == maxima.unsqueeze(1)  # (B, N, C')
+    indices = points.shape[1] - torch.where(at_max, reversed_positions, 0).amax(dim=1).long()
+    return maxima, indices
+
+
+_COMPILED_SEARCH: list = []
+
+
+def _compiled_search():
+    """:func:`_maxima_and_first_arg_max` compiled, shared by every encoder: one program per chunk shape, a few large
+    kernels, so launched from Python (no C++ wrapper)."""
+    if not _COMPILED_SEARCH:
+        _COMPILED_SEARCH.append(compile_static(_maxima_and_first_arg_max, cpp_wrapper=False))
+    return _COMPILED_SEARCH[0]
 
 
 class StateEncoder(nn.Module):
@@ -187,6 +222,7 @@ class ObservationEncoder(nn.Module):
             config.pointnet_hidden_dims,
             config.encoder_output_dim,
             winners_backward=config.pointnet_winners_backward,
+            winner_search=config.pointnet_winner_search,
         )
         state_ft = config.robot_state_feature
         self.state = StateEncoder(state_ft.shape[0], config.state_mlp_dims) if state_ft is not None else None

@@ -12,6 +12,7 @@ from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
 from ..configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
+from .compiled import call_compiled, compile_static
 from .model import PocketDP3Model
 from .sampler import ddim_steps, initial_noise
 
@@ -129,15 +130,5 @@ class ChunkSampler:
             return getattr(model, name)(*args)
         compiled = self._compiled.get((id(model), name))
         if compiled is None:
-            compiled = self._compiled[(id(model), name)] = torch.compile(
-                getattr(model, name), dynamic=False, options={"cpp_wrapper": True}
-            )
-        try:
-            return compiled(*args)
-        except torch._dynamo.exc.BackendCompilerFailed as e:  # e.g. no C++ compiler on a CPU, no Triton on a GPU
-            device = args[0].device.type
-            raise RuntimeError(
-                f"inference_backend='compile' could not compile for {device} "
-                f"({type(e.inner_exception).__name__}: {e.inner_exception}); it needs a C++ compiler "
-                "on a CPU or Triton on a GPU. Use --policy.inference_backend=eager instead."
-            ) from e
+            compiled = self._compiled[(id(model), name)] = compile_static(getattr(model, name), cpp_wrapper=True)
+        return call_compiled(compiled, "inference_backend", *args)
