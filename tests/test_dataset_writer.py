@@ -257,3 +257,39 @@ def test_a_signal_during_the_move_waits_until_the_new_dataset_is_in_place(tmp_pa
         pytest.fail("the signal was not raised once the move was done")
     assert len(LeRobotDataset(REPO, root=target)) == 2 and not (target / "old-marker").exists()
     assert hidden(tmp_path) == []
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_that_a_library_turns_into_its_own_error_is_still_an_interruption(tmp_path, capsys, sig):
+    """pyarrow catches an exception raised in one of its Python callbacks and raises its own (a ValueError, one of
+    the errors a command reports as bad input): a signal landing there still ends the command as interrupted, with
+    128 + its number, and the staged dataset is removed."""
+    import argparse
+
+    from lerobot_pocketdp3.dataset_writer import StagedDataset, run_cli
+
+    target = tmp_path / "ds"
+
+    def write(args) -> str:
+        with StagedDataset(target, overwrite=False) as staged:
+            features = {"x": {"dtype": "float32", "shape": (1,), "names": None}}
+            staged.create(repo_id=REPO, fps=10, features=features, use_videos=False)
+            try:  # what pyarrow does with the signal's exception
+                os.kill(os.getpid(), sig)
+            except BaseException as err:
+                raise ValueError("Column data is inconsistent with schema") from err
+            pytest.fail("the signal was not raised")
+        return "written"
+
+    parser = argparse.ArgumentParser(prog="writer")
+    parser.add_argument("--root", default=str(target))
+    assert run_cli(parser, [], write) == 128 + sig
+    err = capsys.readouterr().err
+    assert f"interrupted by {sig.name}" in err and "error:" not in err
+    assert not target.exists() and hidden(tmp_path) == []
+
+    def bad_input(args) -> str:
+        raise ValueError("bad input")
+
+    assert run_cli(parser, [], bad_input) == 2  # no signal: the same error is bad input
+    assert "writer: error: bad input" in capsys.readouterr().err

@@ -197,27 +197,32 @@ class Interrupted(KeyboardInterrupt):
         self.signum = signum
 
 
-def _raise_interrupted(signum: int, frame: object) -> None:
-    for sig in INTERRUPTS:  # the cleanup that now unwinds is not cut short by a second signal
-        signal.signal(sig, signal.SIG_IGN)
-    raise Interrupted(signum)
-
-
 @contextlib.contextmanager
-def interrupts_unwind() -> Iterator[None]:
+def interrupts_unwind() -> Iterator[list[int]]:
     """Within the block SIGINT and SIGTERM raise :class:`Interrupted`, and later ones are ignored.
 
     Without a handler SIGTERM (``kill``, a job scheduler) ends the process at once, skipping every cleanup.
-    The previous handlers are restored on leaving the block. Outside the main thread this does nothing.
+    Yields the list of the signals that arrived (the first one raised): a library that catches the raised
+    exception and raises its own instead (pyarrow does, when the signal lands in one of its Python callbacks) still
+    leaves the signal there. The previous handlers are restored on leaving the block. Outside the main thread this
+    does nothing.
     """
+    arrived: list[int] = []
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield arrived
         return
+
+    def raise_interrupted(signum: int, frame: object) -> None:
+        for sig in INTERRUPTS:  # the cleanup that now unwinds is not cut short by a second signal
+            signal.signal(sig, signal.SIG_IGN)
+        arrived.append(signum)
+        raise Interrupted(signum)
+
     previous = {sig: signal.getsignal(sig) for sig in INTERRUPTS}
     for sig in INTERRUPTS:
-        signal.signal(sig, _raise_interrupted)
+        signal.signal(sig, raise_interrupted)
     try:
-        yield
+        yield arrived
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -249,14 +254,19 @@ def run_cli(
     import datasets
 
     datasets.disable_progress_bars()  # one "Map" bar per saved episode would bury ours
-    with interrupts_unwind():
+    with interrupts_unwind() as arrived:
         try:
             summary = write(args)
-        except errors as err:
-            print(f"{parser.prog}: error: {err}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt as err:
-            signum = err.signum if isinstance(err, Interrupted) else signal.SIGINT
+        except BaseException as err:
+            if arrived:  # whatever the raised Interrupted became on its way up
+                signum = arrived[0]
+            elif isinstance(err, KeyboardInterrupt):
+                signum = signal.SIGINT
+            elif isinstance(err, errors):
+                print(f"{parser.prog}: error: {err}", file=sys.stderr)
+                return 2
+            else:
+                raise
             print(
                 f"{parser.prog}: interrupted by {signal.Signals(signum).name}; no partial dataset was left at "
                 f"{getattr(args, target)}",
