@@ -64,7 +64,7 @@ class PocketDP3Config(PreTrainedConfig):
             winners are recomputed (finding them takes a `nonzero`); on other devices, which that would stall
             with a device-to-host sync, one row per channel is recomputed instead (fixed shapes, no sync).
         pointnet_winner_search: How the winners-only backward finds the winning points on a CPU: "eager" (default)
-            op by op; "compile" as a torch.compile program (Inductor, C++ wrapper) that fuses the per-point MLP's
+            op by op; "compile" as a torch.compile program (Inductor) that fuses the per-point MLP's
             LayerNorms and ReLUs with the max reductions, compiled at the first training batch for each chunk
             shape (seconds; a C++ compiler), then faster per step (docs/benchmarks.md). The same winners, hence the
             same loss and gradients, except between points whose values differ by float rounding. Read only when

@@ -5,6 +5,8 @@ pointcloud (B, T, N, C), state (B, T, S) -> condition (B, G), G = T * (encoder_o
 
 from __future__ import annotations
 
+import functools
+
 import einops
 import torch
 from torch import Tensor, nn
@@ -179,15 +181,11 @@ def _maxima_and_first_arg_max(point_mlp: nn.Sequential, points: Tensor, reversed
     return maxima, indices
 
 
-_COMPILED_SEARCH: list = []
-
-
+@functools.cache
 def _compiled_search():
     """:func:`_maxima_and_first_arg_max` compiled, shared by every encoder: one program per chunk shape, a few large
     kernels, so launched from Python (no C++ wrapper)."""
-    if not _COMPILED_SEARCH:
-        _COMPILED_SEARCH.append(compile_static(_maxima_and_first_arg_max, cpp_wrapper=False))
-    return _COMPILED_SEARCH[0]
+    return compile_static(_maxima_and_first_arg_max, cpp_wrapper=False)
 
 
 class StateEncoder(nn.Module):
