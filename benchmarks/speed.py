@@ -12,8 +12,10 @@ parts:
    native, else fp32; ``--amp true|false`` overrides), at batch 64 and 128, PocketDP3-tiny on synthetic normalised
    MetaWorld-shaped batches; also the new code with the dense backward (``pointnet_winners_backward=False``) and
    with torch's looped AdamW (``optimizer_fused=False``), and on a CPU with the compiled winner search
-   (``pointnet_winner_search="compile"``, an option) and with malloc left as it is (``cpu_keep_freed_memory=False``,
-   in a worker of its own), to show what each gives alone. The new code's FLOPs are counted (torch's FLOP counter
+   (``pointnet_winner_search="compile"``, an option), with the winners' features recomputed with autograd instead of
+   backpropagated from the search's own activations (``reuse_search_activations=False``, the code before that), and
+   with malloc left as it is (``cpu_keep_freed_memory=False``, in a worker of its own), to show what each gives
+   alone. The new code's FLOPs are counted (torch's FLOP counter
    over one step) and set against the CPU's nominal arithmetic peak in that precision.
 2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
    and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages, each
@@ -127,7 +129,8 @@ class TrainingImpl:
     preset on ``get_optim_params``). `dense` / `looped`: the new code with the dense backward / looped AdamW.
     `keep_freed_memory=False`: the new code with malloc left as it is (``cpu_keep_freed_memory=False``; a process-wide
     setting, so such an implementation needs a worker of its own). `compiled_search`: the new code with
-    ``pointnet_winner_search="compile"`` (compiled in the warm-up steps)."""
+    ``pointnet_winner_search="compile"`` (compiled in the warm-up steps). `recompute_winners`: the new code with the
+    winners' features recomputed with autograd (``PointCloudEncoder.reuse_search_activations = False``)."""
 
     def __init__(
         self,
@@ -139,6 +142,7 @@ class TrainingImpl:
         looped: bool = False,
         keep_freed_memory: bool = True,
         compiled_search: bool = False,
+        recompute_winners: bool = False,
     ):
         self.device = torch.device(device)
         config = {} if keep_freed_memory else {"cpu_keep_freed_memory": False}
@@ -149,6 +153,8 @@ class TrainingImpl:
             self.policy.model.obs_encoder.pointcloud.winners_backward = False
         if looped:
             self.policy.config.optimizer_fused = False
+        if recompute_winners:
+            self.policy.model.obs_encoder.pointcloud.reuse_search_activations = False
         self.opt = self.policy.config.get_optimizer_preset().build(self.policy.get_optim_params())
         self.policy.train()
         self.batch = synthetic_batch(batch_size, self.device)
@@ -420,6 +426,7 @@ def bench_training(sides: Sides, batch_sizes, rounds: int, per_round: int, warmu
         impls["new, looped AdamW"] = sides.make(sides.new, "TrainingImpl", looped=True, **kw)
         if sides.device == "cpu":
             impls["new, compiled winner search"] = sides.make(sides.new, "TrainingImpl", compiled_search=True, **kw)
+            impls["new, winners recomputed"] = sides.make(sides.new, "TrainingImpl", recompute_winners=True, **kw)
             impls["new, malloc left as it is"] = sides.make(
                 sides.plain(), "TrainingImpl", keep_freed_memory=False, **kw
             )

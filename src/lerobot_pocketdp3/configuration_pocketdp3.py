@@ -61,8 +61,9 @@ class PocketDP3Config(PreTrainedConfig):
             to float rounding: the per-point MLP runs over all points without autograd, then with autograd
             over only the points that win some channel of the max-pool (the only ones max-pooling sends
             gradient to). False runs autograd over all points (the official code's way). On a CPU the unique
-            winners are recomputed (finding them takes a `nonzero`); on other devices, which that would stall
-            with a device-to-host sync, one row per channel is recomputed instead (fixed shapes, no sync).
+            winners are found (finding them takes a `nonzero`) and, in float32, backpropagated from the
+            activations the search computed (under autocast they are recomputed); on other devices, which that
+            would stall with a device-to-host sync, one row per channel is recomputed (fixed shapes, no sync).
         pointnet_winner_search: How the winners-only backward finds the winning points on a CPU: "eager" (default)
             op by op; "compile" as a torch.compile program (Inductor) that fuses the per-point MLP's
             LayerNorms and ReLUs with the max reductions, compiled at the first training batch for each chunk

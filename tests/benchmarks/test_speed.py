@@ -24,6 +24,7 @@ from fixtures.speed_today import (
 )
 from lerobot_pocketdp3.depth import PointCloudPipeline
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+from lerobot_pocketdp3.network.encoder import PointCloudEncoder, _WinnerPool
 from lerobot_pocketdp3.network.sampler import ddim_steps, make_noise_scheduler
 
 SAVED = dict(np.load(FIXTURE))
@@ -100,7 +101,7 @@ def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype, search
         points[4, 9, 1] = float("inf")
     with torch.no_grad(), torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
         expected = torch.max(enc.point_mlp(points), dim=-2)
-        positive, winners, slots = enc._winners_no_grad(points)
+        positive, winners, slots, _, _ = enc._winners_no_grad(points)
     assert torch.equal(positive, ~(expected.values <= 0))
     n = points.shape[1]
     want = expected.indices + n * torch.arange(points.shape[0]).unsqueeze(1)
@@ -167,12 +168,64 @@ def test_compiled_winner_search_gives_todays_training_step_and_reads_the_weights
     with torch.no_grad():
         for p in enc.point_mlp.parameters():
             p.add_(0.5 * torch.randn(p.shape, generator=g))
-    got = enc._winners_no_grad(points)
+    got = enc._winners_no_grad(points, keep_pre_norm=True)
     enc.winner_search = "eager"
-    want = enc._winners_no_grad(points)
-    for a, b in zip(got, want, strict=True):
-        assert torch.equal(a, b)
+    want = enc._winners_no_grad(points, keep_pre_norm=True)
+    for field in ("positive", "winners", "slots"):
+        assert torch.equal(getattr(got, field), getattr(want, field)), field
+    for a, b in zip([got.maxima, *got.pre_norm], [want.maxima, *want.pre_norm], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)  # the maxima, the kept Linear outputs at the winners
     assert got[1].shape != before.shape or not torch.equal(got[1], before)  # the new weights moved the winners
+
+
+def test_winner_pool_backward_is_the_dense_paths():
+    """The max-pool through the winners, backpropagated from the search's kept Linear outputs (`_WinnerPool`), is the
+    dense path's max-pool (`torch.max` over the per-point MLP) and its gradients, in float64 to 1e-10: every weight,
+    bias, LayerNorm scale and shift, with ReLUs on both sides of zero and channels whose maximum is negative."""
+    torch.manual_seed(0)
+    enc = PointCloudEncoder(3, (16, 32, 24), 8).double()
+    for p in enc.parameters():  # LayerNorm's initial ones and zeros would hide a mix-up of scale and shift
+        torch.nn.init.normal_(p)
+    with torch.no_grad():
+        enc.point_mlp[-2].bias[:4] = -10.0  # four channels negative at every point: no winner, no gradient
+    points = torch.randn(5, 40, 3, dtype=torch.float64)
+    found = enc._winners_no_grad(points, keep_pre_norm=True, bucket=16)
+    assert found.winners.numel() % 16 == 0 and not found.positive[:, :4].any() and found.positive[:, 4:].any()
+    params = list(enc.point_mlp.parameters())
+    winner_points = points.reshape(-1, 3)[found.winners]
+    pooled = _WinnerPool.apply(
+        enc.point_mlp, found.maxima, found.slots, found.positive, winner_points, *found.pre_norm, *params
+    )
+    want_pooled = torch.max(enc.point_mlp(points), dim=1).values  # (B, C'), the last ReLU included
+    torch.testing.assert_close(pooled, want_pooled, rtol=1e-12, atol=1e-12)
+    upstream = torch.randn_like(pooled)
+    got = torch.autograd.grad(pooled, params, upstream)
+    want = torch.autograd.grad(want_pooled, params, upstream)
+    for (name, _), a, b in zip(enc.point_mlp.named_parameters(), got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=name)
+    hidden = torch.relu(torch.nn.functional.layer_norm(found.pre_norm[0], (16,), params[2], params[3]))
+    assert (hidden == 0).any() and (hidden > 0).any()  # the ReLU's backward is exercised both ways
+
+
+@pytest.mark.parametrize("reuse", [True, False])
+@pytest.mark.parametrize("search", ["eager", pytest.param("compile", marks=pytest.mark.slow)])
+def test_backward_from_the_search_activations_is_todays_step(monkeypatch, reuse, search):
+    """On a CPU in fp32 the winners' backward runs from the search's own activations (`_WinnerPool`, once per
+    step) or, with `reuse_search_activations` off, from a recomputation: today's loss and gradients either way. Under
+    bf16 autocast the winners are always recomputed."""
+    case = "train/512_8"
+    new = _policy(n_points=512, pointnet_winner_search=search)
+    monkeypatch.setattr(new.model.obs_encoder.pointcloud, "reuse_search_activations", reuse)
+    calls = []
+    real_apply = _WinnerPool.apply
+    monkeypatch.setattr(_WinnerPool, "apply", lambda *args: calls.append(1) or real_apply(*args))
+    loss, grads = loss_and_grads(new, _saved_batch(case), None)
+    assert len(calls) == int(reuse)
+    np.testing.assert_allclose(loss.item(), SAVED[f"{case}/fp32/loss"], rtol=1e-6, atol=0)
+    _assert_grads_match(grads, _saved_grads(case, "fp32"))
+    calls.clear()
+    loss_and_grads(new, _saved_batch(case), torch.bfloat16)
+    assert calls == []
 
 
 def test_gradient_sketch_sees_a_wrong_gradient():

@@ -6,6 +6,7 @@ pointcloud (B, T, N, C), state (B, T, S) -> condition (B, G), G = T * (encoder_o
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import einops
 import torch
@@ -13,6 +14,23 @@ from torch import Tensor, nn
 
 from ..configuration_pocketdp3 import PocketDP3Config
 from .compiled import call_compiled, compile_static
+
+
+class Winners(NamedTuple):
+    """The winning points of a batch's max-pool, found without autograd (:meth:`PointCloudEncoder._winners_no_grad`).
+
+    positive (B, C') bool: the channel's maximum is > 0 (or NaN); winners (K,): sorted flat indices into the B * N
+    points of the points that hold some positive channel's maximum, each once; slots (B, C'): for each positive
+    channel, the row in `winners` of a point holding its maximum (0 where not positive); maxima (B, C'): each
+    channel's maximum before the last ReLU; pre_norm: each layer's Linear output at the winners, (K, C_l) per layer,
+    when asked for (else empty).
+    """
+
+    positive: Tensor
+    winners: Tensor
+    slots: Tensor
+    maxima: Tensor
+    pre_norm: list[Tensor]
 
 
 class PointCloudEncoder(nn.Module):
@@ -28,6 +46,12 @@ class PointCloudEncoder(nn.Module):
     with the backward pass on the winning points only (at most one per channel). With `winner_search="compile"`
     the search pass over all points runs on a CPU as one torch.compile program per chunk shape (LayerNorm, ReLU
     and the max reductions fused): the same winners, except between points whose values differ by float rounding.
+
+    On a CPU in float32 (no autocast) the winners' features are not recomputed (:class:`_WinnerPool`): the pooled
+    features are the search's maxima, and the backward pass goes through the layers from the Linear outputs the
+    search kept at the winning points, so their matrix products run once, in the backward, and the last LayerNorm's
+    backward uses that each winning point gets gradient in few channels. Under autocast (bf16) the winners are
+    recomputed with autograd.
     """
 
     def __init__(
@@ -53,6 +77,9 @@ class PointCloudEncoder(nn.Module):
     WINNER_BUCKET = 1024
     per_channel_winners = False
     """Use the sync-free per-channel recomputation on a CPU too (it is always used on other devices)."""
+    reuse_search_activations = True
+    """On a CPU in float32, backpropagate from the search's own activations at the winners (:class:`_WinnerPool`)
+    instead of recomputing the winners' features with autograd."""
 
     def forward(self, points: Tensor) -> Tensor:
         if not torch.is_grad_enabled():
@@ -93,21 +120,41 @@ class PointCloudEncoder(nn.Module):
         if points.device.type != "cpu" or self.per_channel_winners:
             _, indices = self._max_pool_no_grad(points)  # (B, C')
             return self._pool_per_channel_winners(points, indices)
-        positive, winners, slots = self._winners_no_grad(points)
+        reuse = self.reuse_search_activations and self._float32_without_autocast(points)
         # K changes every step; rounded up to a multiple of WINNER_BUCKET (with copies of the first winner, which
         # are never pooled and so get no gradient) the matrix shapes repeat, and the CPU matmul library's
         # per-shape caches stop growing (with a new shape every step they would grow without bound).
-        winners = torch.cat([winners, winners[:1].expand(-winners.numel() % self.WINNER_BUCKET)])  # (K',)
-        features = self.point_mlp(points.reshape(b * n, c)[winners])  # (K', C')
+        found = self._winners_no_grad(points, keep_pre_norm=reuse, bucket=self.WINNER_BUCKET)
+        winner_points = points.reshape(b * n, c)[found.winners]  # (K', C)
+        if reuse:
+            return _WinnerPool.apply(
+                self.point_mlp,
+                found.maxima,
+                found.slots,
+                found.positive,
+                winner_points,
+                *found.pre_norm,
+                *self.point_mlp.parameters(),
+            )
+        features = self.point_mlp(winner_points)  # (K', C')
         # A channel whose maximum is <= 0 pools to 0 after the ReLU, with no gradient, as in the dense path.
-        return torch.gather(features, 0, slots) * positive  # (B, C')
+        return torch.gather(features, 0, found.slots) * found.positive  # (B, C')
 
-    def _winners_no_grad(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _float32_without_autocast(self, points: Tensor) -> bool:
+        """Whether the per-point MLP runs in plain float32 here (the condition of :class:`_WinnerPool`)."""
+        return (
+            points.dtype == torch.float32
+            and not points.requires_grad
+            and not torch.is_autocast_enabled(points.device.type)
+            and all(p.dtype == torch.float32 for p in self.point_mlp.parameters())
+        )
+
+    def _winners_no_grad(self, points: Tensor, keep_pre_norm: bool = False, bucket: int = 1) -> Winners:
         """The arg-max points of the max-pool without autograd, found without an arg-max reduction (CPU).
 
-        points (B, N, C) -> positive (B, C') bool: the channel's maximum is > 0; winners (K,): sorted flat indices
-        into the B * N points of the points that hold some positive channel's maximum, each once; slots (B, C'):
-        for each positive channel, the row in `winners` of a point holding its maximum (0 where not positive).
+        points (B, N, C) -> :class:`Winners`; with `keep_pre_norm` each layer's Linear output at the winners too.
+        With `bucket`, `winners` and the kept outputs are padded to K' rows, a multiple of it, by copies of their
+        first row (no slot points at them).
 
         Per chunk of clouds the maxima come from `amax` (torch's arg-max reduction over the points is ten times
         slower on a CPU), and each channel's arg-max is the first point whose value equals its maximum (the same
@@ -118,18 +165,30 @@ class PointCloudEncoder(nn.Module):
         b, n = points.shape[:2]
         clouds_per_chunk = max(1, self.CPU_CHUNK_POINTS // n)
         reversed_positions = torch.arange(n, 0, -1, dtype=torch.float32).view(1, n, 1)  # n - i at point i, exact
-        positive, winners, slots = [], [], []
+        positive, winners, slots, maxima_per_chunk = [], [], [], []
+        # The kept outputs go straight into buffers of at most one row per point and positive channel, padding
+        # included (no concatenation of the chunks' rows: on a CPU each copy of them is a pass through memory).
+        widths = [layer.out_features for layer in list(self.point_mlp)[::3]]
+        capacity = min(b * n, b * widths[-1]) + bucket - 1
+        kept = [torch.empty(capacity, w, dtype=points.dtype) for w in widths] if keep_pre_norm else []
         found = 0
         with torch.no_grad():
             for first in range(0, b, clouds_per_chunk):
                 chunk = points[first : first + clouds_per_chunk]
                 bc = chunk.shape[0]
                 if self.winner_search == "compile":
-                    maxima, indices = call_compiled(
-                        _compiled_search(), "pointnet_winner_search", self.point_mlp, chunk, reversed_positions
+                    maxima, indices, pre_norm = call_compiled(
+                        _compiled_search(),
+                        "pointnet_winner_search",
+                        self.point_mlp,
+                        chunk,
+                        reversed_positions,
+                        keep_pre_norm,
                     )
                 else:
-                    maxima, indices = _maxima_and_first_arg_max(self.point_mlp, chunk, reversed_positions)
+                    maxima, indices, pre_norm = _maxima_and_first_arg_max(
+                        self.point_mlp, chunk, reversed_positions, keep_pre_norm
+                    )
                 # (the count of a nonzero, not a scalar read-back, which tests/test_modeling_sync.py counts as a sync)
                 if maxima.isnan().view(-1).nonzero().numel() != 0:
                     # torch.max's arg-max, which carries NaN into the loss as the dense path does
@@ -143,10 +202,23 @@ class PointCloudEncoder(nn.Module):
                 rank = wins.cumsum(0) - 1
                 slot = torch.where(pos, rank[flat] + found, 0)
                 positive.append(pos)
+                maxima_per_chunk.append(maxima)
                 winners.append(rows + first * n)
                 slots.append(slot)
+                for buffer, z in zip(kept, pre_norm, strict=True):
+                    torch.index_select(z.reshape(bc * n, -1), 0, rows, out=buffer[found : found + rows.numel()])
                 found += rows.numel()
-        return torch.cat(positive), torch.cat(winners), torch.cat(slots)
+            pad = -found % bucket
+            winners = torch.cat([*winners, winners[0][:1].expand(pad)])  # (K',)
+            for buffer in kept:
+                buffer[found : found + pad] = buffer[0]
+        return Winners(
+            torch.cat(positive),
+            winners,
+            torch.cat(slots),
+            torch.cat(maxima_per_chunk),
+            [buffer[: found + pad] for buffer in kept],
+        )
 
     def _pool_per_channel_winners(self, points: Tensor, indices: Tensor) -> Tensor:
         """The winners' recomputation without a host sync (the GPU path): one row per channel, (B, C') rows.
@@ -161,24 +233,112 @@ class PointCloudEncoder(nn.Module):
         return torch.diagonal(features, dim1=1, dim2=2)  # (B, C'): channel j of the row of channel j's winner
 
 
-def _point_features(point_mlp: nn.Sequential, x: Tensor) -> Tensor:
-    """The per-point MLP without autograd, its ReLUs in place: (B, N, C) -> (B, N, C') before the last ReLU."""
+def _point_features(point_mlp: nn.Sequential, x: Tensor, pre_norm: list[Tensor] | None = None) -> Tensor:
+    """The per-point MLP without autograd, its ReLUs in place: (B, N, C) -> (B, N, C') before the last ReLU.
+    `pre_norm`, if given, receives each layer's Linear output (B, N, C_l), before its LayerNorm."""
     layers = list(point_mlp)
     for i in range(0, len(layers), 3):
-        x = layers[i + 1](layers[i](x))  # Linear, LayerNorm
+        x = layers[i](x)  # Linear
+        if pre_norm is not None:
+            pre_norm.append(x)
+        x = layers[i + 1](x)  # LayerNorm
         if i + 3 < len(layers):
             x = x.relu_()
     return x
 
 
-def _maxima_and_first_arg_max(point_mlp: nn.Sequential, points: Tensor, reversed_positions: Tensor):
+def _maxima_and_first_arg_max(
+    point_mlp: nn.Sequential, points: Tensor, reversed_positions: Tensor, keep_pre_norm: bool = False
+) -> tuple[Tensor, Tensor, list[Tensor]]:
     """points (B, N, C) -> each channel's maximum over the points (B, C') and its first arg-max (B, C'), before the
-    last ReLU; `reversed_positions` (1, N, 1) float32 holds N - i at point i."""
-    x = _point_features(point_mlp, points)
+    last ReLU, and with `keep_pre_norm` each layer's Linear output (B, N, C_l) (else an empty list);
+    `reversed_positions` (1, N, 1) float32 holds N - i at point i."""
+    pre_norm: list[Tensor] | None = [] if keep_pre_norm else None
+    x = _point_features(point_mlp, points, pre_norm)
     maxima = x.amax(dim=1)  # (B, C')
     at_max = x == maxima.unsqueeze(1)  # (B, N, C')
     indices = points.shape[1] - torch.where(at_max, reversed_positions, 0).amax(dim=1).long()
-    return maxima, indices
+    return maxima, indices, pre_norm or []
+
+
+class _WinnerPool(torch.autograd.Function):
+    """The max-pooled features (B, C') through the winning points, backpropagated from the search's activations.
+
+    ``apply(point_mlp, maxima, slots, positive, points, z_1, ..., z_L, *point_mlp.parameters())``: the search's
+    maxima, slots and positive (B, C') (:class:`Winners`), the winning points (K, C) and each layer's Linear output
+    z_l (K, C_l) at them, as the search computed them (float32, no autocast).
+
+    Forward: the pooled features after the last ReLU, `maxima` where `positive` (else 0): the dense path's values.
+    Backward: the gradient of channel j of cloud b lands on the last layer's output at row `slots[b, j]`, channel j
+    (a few channels per row); the last LayerNorm's backward takes that sparsity into account (per row, two sums over
+    those entries, then one dense pass over z_L), the earlier layers go through autograd's own LayerNorm backward
+    with their LayerNorm and ReLU recomputed from z_l (elementwise), and every layer's Linear gets its weight and bias
+    gradients from the kept inputs. The gradients are those of the dense path up to float rounding; the points get
+    none.
+    """
+
+    @staticmethod
+    def forward(ctx, point_mlp: nn.Sequential, maxima: Tensor, slots: Tensor, positive: Tensor, *tensors: Tensor):
+        n_layers = len(point_mlp) // 3
+        ctx.n_layers = n_layers
+        ctx.eps = [point_mlp[3 * i + 1].eps for i in range(n_layers)]
+        ctx.save_for_backward(slots, positive, *tensors)
+        return torch.where(positive, maxima, 0)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor):
+        slots, positive, points, *saved = ctx.saved_tensors
+        n_layers = ctx.n_layers
+        pre_norm, params = saved[:n_layers], saved[n_layers:]
+        # Each layer's input: the points, then the ReLU of the previous LayerNorm (recomputed from its z).
+        inputs, stats = [points], []
+        for i in range(n_layers - 1):
+            weight, bias = params[4 * i + 2], params[4 * i + 3]
+            normed, mean, rstd = torch.native_layer_norm(pre_norm[i], (weight.numel(),), weight, bias, ctx.eps[i])
+            inputs.append(normed.relu_())
+            stats.append((mean, rstd))
+        grads: list[Tensor | None] = [None] * len(params)
+        last = n_layers - 1
+        dz, grads[4 * last + 2], grads[4 * last + 3] = _sparse_layer_norm_backward(
+            grad * positive, slots, pre_norm[last], params[4 * last + 2], ctx.eps[last]
+        )
+        for i in reversed(range(n_layers)):
+            if i < last:
+                norm_w, norm_b = params[4 * i + 2], params[4 * i + 3]
+                mean, rstd = stats[i]
+                dz, grads[4 * i + 2], grads[4 * i + 3] = torch.ops.aten.native_layer_norm_backward(
+                    grad, pre_norm[i], [norm_w.numel()], mean, rstd, norm_w, norm_b, [True, True, True]
+                )  # (K, C_l), (C_l,), (C_l,)
+            grads[4 * i] = dz.t() @ inputs[i]  # (C_l, C_{l-1})
+            grads[4 * i + 1] = dz.sum(0)
+            if i > 0:  # through the previous layer's ReLU: (K, C_{l-1})
+                grad = torch.ops.aten.threshold_backward(dz @ params[4 * i], inputs[i], 0)
+        return None, None, None, None, None, *([None] * n_layers), *grads
+
+
+def _sparse_layer_norm_backward(
+    pooled_grad: Tensor, slots: Tensor, z: Tensor, weight: Tensor, eps: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """LayerNorm's backward where the output's gradient is `pooled_grad[b, j]` at row `slots[b, j]`, channel j, and
+    0 elsewhere: pooled_grad, slots (B, C), the LayerNorm's input z (K, C) -> dz (K, C), d_weight (C,), d_bias (C,).
+
+    With x = (z - mean) * rstd per row and g the weighted output gradient (weight * its gradient), LayerNorm's input
+    gradient is rstd * (g - mean(g) - x * mean(g * x)): the two row means are sums over the row's few entries, and the
+    dense part is affine in x, computed in place over it.
+    """
+    k, c = z.shape
+    # x, its row means and rstds in one pass (LayerNorm's kernel; with unit scale and zero shift, its fast path)
+    x, _, rstd = torch.native_layer_norm(z, (c,), torch.ones_like(weight), torch.zeros_like(weight), eps)
+    rows, cols = slots.reshape(-1), torch.arange(c).expand_as(slots).reshape(-1)
+    x_at = x[rows, cols].view_as(slots)  # (B, C), at the entries
+    d_bias, d_weight = pooled_grad.sum(0), (pooled_grad * x_at).sum(0)
+    g = pooled_grad * weight  # (B, C)
+    sum_g = torch.zeros(k, dtype=z.dtype).index_add_(0, rows, g.reshape(-1)).unsqueeze(1)  # (K, 1)
+    sum_gx = torch.zeros(k, dtype=z.dtype).index_add_(0, rows, (g * x_at).reshape(-1)).unsqueeze(1)
+    dz = x.mul_(rstd * sum_gx / -c).add_(rstd * sum_g / -c)  # (K, C), in x's memory
+    dz.index_put_((rows, cols), (g * rstd[slots, 0]).reshape(-1), accumulate=True)
+    return dz, d_weight, d_bias
 
 
 @functools.cache
