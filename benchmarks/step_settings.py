@@ -9,11 +9,14 @@ the hardware (``--amp auto``). Settings (the CPU ones only on a CPU):
 
 - ``default``: the config's defaults;
 - ``winners recomputed``: the winners-only backward recomputing the winning points with autograd
-  (``PointCloudEncoder.reuse_search_activations = False``) instead of backpropagating from the search's activations;
+  (``PointCloudEncoder.reuse_search_activations = False``) instead of backpropagating from the search's activations
+  (in float32; under bf16 autocast the default recomputes them too, so there the two are the same code);
 - ``compiled winner search``: ``--policy.pointnet_winner_search=compile`` (compiled in the warm-up steps);
 - ``dense backward``: ``--policy.pointnet_winners_backward=false``.
 
     python -m benchmarks.step_settings [--batch-sizes 64 128] [--rounds 10] [--steps-per-round 3] [--quick]
+
+``--quick`` (a smoke test) takes 2 rounds of 1 step whatever the counts given.
 """
 
 from __future__ import annotations
