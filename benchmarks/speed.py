@@ -15,8 +15,8 @@ parts:
    (``pointnet_winner_search="compile"``, an option), with the winners' features recomputed with autograd instead of
    backpropagated from the search's own activations (``reuse_search_activations=False``, the code before that), and
    with malloc left as it is (``cpu_keep_freed_memory=False``, in a worker of its own), to show what each gives
-   alone. The new code's FLOPs are counted (torch's FLOP counter
-   over one step) and set against the CPU's nominal arithmetic peak in that precision.
+   alone. The new code's FLOPs are counted (torch's FLOP counter over one step) and set against the CPU's nominal
+   arithmetic peak in that precision.
 2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
    and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages, each
    revision through its own depth -> points path; plus the new code with ``fps_search_height=4`` (the FPS search on

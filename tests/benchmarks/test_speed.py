@@ -163,7 +163,7 @@ def test_compiled_winner_search_gives_todays_training_step_and_reads_the_weights
     _assert_grads_match(grads, _saved_grads(case, "fp32"))
     enc = new.model.obs_encoder.pointcloud
     points = _saved_batch(case)["observation.pointcloud"].flatten(0, 1)
-    before = enc._winners_no_grad(points)[1]
+    before = enc._winners_no_grad(points).winners
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for p in enc.point_mlp.parameters():
@@ -175,7 +175,8 @@ def test_compiled_winner_search_gives_todays_training_step_and_reads_the_weights
         assert torch.equal(getattr(got, field), getattr(want, field)), field
     for a, b in zip([got.maxima, *got.pre_norm], [want.maxima, *want.pre_norm], strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)  # the maxima, the kept Linear outputs at the winners
-    assert got[1].shape != before.shape or not torch.equal(got[1], before)  # the new weights moved the winners
+    moved = got.winners.shape != before.shape or not torch.equal(got.winners, before)
+    assert moved  # the new weights moved the winners
 
 
 def test_winner_pool_backward_is_the_dense_paths():

@@ -156,8 +156,9 @@ class PointCloudEncoder(nn.Module):
         With `bucket`, `winners` and the kept outputs are padded to K' rows, a multiple of it, by copies of their
         first row (no slot points at them).
 
-        Per chunk of clouds the maxima come from `amax` (torch's arg-max reduction over the points is ten times
-        slower on a CPU), and each channel's arg-max is the first point whose value equals its maximum (the same
+        Per chunk of clouds the maxima come from `amax` (on the CPU this was chosen on, torch's arg-max reduction
+        over the points was the slower way; which is faster depends on the CPU, docs/benchmarks.md), and each
+        channel's arg-max is the first point whose value equals its maximum (the same
         float on both sides, so the test is exact; of tied points the first, as `torch.max` picks it): the
         largest of the points' reversed positions where the value equals the maximum. A chunk with NaN
         features takes `torch.max`'s arg-max instead, so that they reach the loss as in the dense path.
