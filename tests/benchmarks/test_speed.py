@@ -7,6 +7,8 @@ DDIM step is diffusers' step, and the batched-modulation sampler gives the saved
 back-projection + crop gives the saved points.
 """
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -24,6 +26,7 @@ from fixtures.speed_today import (
 )
 from lerobot_pocketdp3.depth import PointCloudPipeline
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+from lerobot_pocketdp3.network import encoder as encoder_module
 from lerobot_pocketdp3.network.encoder import PointCloudEncoder, _WinnerPool
 from lerobot_pocketdp3.network.sampler import ddim_steps, make_noise_scheduler
 
@@ -83,13 +86,17 @@ def test_no_grad_pass_gives_the_dense_max_pool(n_points, batch_size):
 
 @pytest.mark.parametrize("case", ["ties", "nan", "inf"])
 @pytest.mark.parametrize("dtype", [None, torch.bfloat16])
-@pytest.mark.parametrize("search", ["eager", pytest.param("compile", marks=pytest.mark.slow)])
-def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype, search):
-    """The CPU winner search (amax, then the first point equal to it), eager or compiled, picks torch.max's arg-max
-    point for every positive channel, each winner once and in order, also with exactly tied points (duplicated
-    points, the first kept), a NaN feature (taken by torch.max's arg-max, as the dense path) and an inf one (equal to
-    its maximum)."""
-    enc = _policy(n_points=512, pointnet_winner_search=search).model.obs_encoder.pointcloud
+@pytest.mark.parametrize(
+    "search", ["eager, equality", "eager, torch.max", pytest.param("compile", marks=pytest.mark.slow)]
+)
+def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(monkeypatch, case, dtype, search):
+    """The CPU winner search, eager (amax and the first point equal to it, or torch.max's arg-max: whichever this CPU
+    runs faster) or compiled, picks torch.max's arg-max point for every positive channel, each winner once and in
+    order, also with exactly tied points (duplicated points, the first kept), a NaN feature (taken by torch.max's
+    arg-max, as the dense path) and an inf one (equal to its maximum)."""
+    equality = search != "eager, torch.max"
+    monkeypatch.setattr(encoder_module, "_equality_search_is_faster", lambda *key: equality)
+    enc = _policy(n_points=512, pointnet_winner_search=search.split(",")[0]).model.obs_encoder.pointcloud
     enc.CPU_CHUNK_POINTS = 1024  # two clouds per chunk: the chunks' offsets are part of the check
     config = make_config(n_points=512)
     points = make_batch(config, 6)["observation.pointcloud"].flatten(0, 1)[..., : config.point_channels].clone()
@@ -101,7 +108,8 @@ def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype, search
         points[4, 9, 1] = float("inf")
     with torch.no_grad(), torch.autocast("cpu", dtype=dtype or torch.float32, enabled=dtype is not None):
         expected = torch.max(enc.point_mlp(points), dim=-2)
-        positive, winners, slots, _, _ = enc._winners_no_grad(points)
+        found = enc._winners_no_grad(points)
+        positive, winners, slots = found.positive, found.winners, found.slots
     assert torch.equal(positive, ~(expected.values <= 0))
     n = points.shape[1]
     want = expected.indices + n * torch.arange(points.shape[0]).unsqueeze(1)
@@ -109,6 +117,26 @@ def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype, search
     assert torch.equal(winners, torch.unique(want[positive]))  # each winner once, sorted, no others
     tied = ((expected.indices >= 10) & (expected.indices < 50)) | (expected.indices == 5)
     assert tied[positive].any()  # some channel's maximum is at a tied point: the tie rule is exercised
+
+
+def test_arg_max_choice_is_timed_once_per_shape_dtype_and_thread_count(monkeypatch):
+    """The eager search's choice between the equality pass and torch.max is timed on the first chunk of a shape,
+    dtype and thread count (five timed runs of each after a warm-up run), and then reused without timing again."""
+    runs = []
+    real = encoder_module._first_equal_to_max
+    monkeypatch.setattr(encoder_module, "_first_equal_to_max", lambda *a: runs.append(1) or real(*a))
+    choose = encoder_module._equality_search_is_faster
+    choose.cache_clear()
+    try:
+        assert isinstance(choose((2, 64, 8), torch.float32, 1), bool)
+        assert len(runs) == 6
+        choose((2, 64, 8), torch.float32, 1)
+        assert len(runs) == 6  # cached
+        choose((2, 64, 8), torch.float32, 2)
+        choose((2, 64, 8), torch.bfloat16, 1)
+        assert len(runs) == 18  # another thread count, another dtype: timed again
+    finally:
+        choose.cache_clear()
 
 
 # Tolerances. fp32: the loss is the same number and the gradients differ only by the summation order of the
@@ -173,30 +201,51 @@ def test_compiled_winner_search_gives_todays_training_step_and_reads_the_weights
     want = enc._winners_no_grad(points, keep_pre_norm=True)
     for field in ("positive", "winners", "slots"):
         assert torch.equal(getattr(got, field), getattr(want, field)), field
-    for a, b in zip([got.maxima, *got.pre_norm], [want.maxima, *want.pre_norm], strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)  # the maxima, the kept Linear outputs at the winners
+    kept = ("maxima", "last_normalized", "last_rstd")
+    for a, b in zip(
+        [*(getattr(got, f) for f in kept), *got.pre_norm],
+        [*(getattr(want, f) for f in kept), *want.pre_norm],
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)  # the maxima, what is kept for the backward
     moved = got.winners.shape != before.shape or not torch.equal(got.winners, before)
     assert moved  # the new weights moved the winners
 
 
-def test_winner_pool_backward_is_the_dense_paths():
-    """The max-pool through the winners, backpropagated from the search's kept Linear outputs (`_WinnerPool`), is the
+def _winner_pool(enc: PointCloudEncoder, points: torch.Tensor, bucket: int = 1) -> torch.Tensor:
+    """The encoder's max-pool through `_WinnerPool`, from its own search: (B, N, C) -> (B, C')."""
+    found = enc._winners_no_grad(points, keep_pre_norm=True, bucket=bucket)
+    assert found.winners.numel() % bucket == 0
+    return _WinnerPool.apply(
+        enc.point_mlp,
+        found.maxima,
+        found.slots,
+        found.positive,
+        found.last_normalized,
+        found.last_rstd,
+        points.reshape(-1, points.shape[-1])[found.winners],
+        *found.pre_norm,
+        *enc.point_mlp.parameters(),
+    )
+
+
+@pytest.mark.parametrize("hidden_dims", [(24,), (16, 24), (16, 32, 24)])
+def test_winner_pool_backward_is_the_dense_paths(hidden_dims):
+    """The max-pool through the winners, backpropagated from the search's kept activations (`_WinnerPool`), is the
     dense path's max-pool (`torch.max` over the per-point MLP) and its gradients, in float64 to 1e-10: every weight,
-    bias, LayerNorm scale and shift, with ReLUs on both sides of zero and channels whose maximum is negative."""
+    bias, LayerNorm scale and shift, with ReLUs on both sides of zero and channels whose maximum is negative; with
+    one layer (no input gradient), two and three."""
     torch.manual_seed(0)
-    enc = PointCloudEncoder(3, (16, 32, 24), 8).double()
+    enc = PointCloudEncoder(3, hidden_dims, 8).double()
     for p in enc.parameters():  # LayerNorm's initial ones and zeros would hide a mix-up of scale and shift
         torch.nn.init.normal_(p)
     with torch.no_grad():
         enc.point_mlp[-2].bias[:4] = -10.0  # four channels negative at every point: no winner, no gradient
     points = torch.randn(5, 40, 3, dtype=torch.float64)
     found = enc._winners_no_grad(points, keep_pre_norm=True, bucket=16)
-    assert found.winners.numel() % 16 == 0 and not found.positive[:, :4].any() and found.positive[:, 4:].any()
+    assert not found.positive[:, :4].any() and found.positive[:, 4:].any()
     params = list(enc.point_mlp.parameters())
-    winner_points = points.reshape(-1, 3)[found.winners]
-    pooled = _WinnerPool.apply(
-        enc.point_mlp, found.maxima, found.slots, found.positive, winner_points, *found.pre_norm, *params
-    )
+    pooled = _winner_pool(enc, points, bucket=16)
     want_pooled = torch.max(enc.point_mlp(points), dim=1).values  # (B, C'), the last ReLU included
     torch.testing.assert_close(pooled, want_pooled, rtol=1e-12, atol=1e-12)
     upstream = torch.randn_like(pooled)
@@ -204,8 +253,33 @@ def test_winner_pool_backward_is_the_dense_paths():
     want = torch.autograd.grad(want_pooled, params, upstream)
     for (name, _), a, b in zip(enc.point_mlp.named_parameters(), got, want, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=name)
-    hidden = torch.relu(torch.nn.functional.layer_norm(found.pre_norm[0], (16,), params[2], params[3]))
-    assert (hidden == 0).any() and (hidden > 0).any()  # the ReLU's backward is exercised both ways
+    for z, norm in zip(found.pre_norm, list(enc.point_mlp)[1::3], strict=False):
+        hidden = torch.relu(norm(z))
+        assert (hidden == 0).any() and (hidden > 0).any()  # the ReLU's backward is exercised both ways
+
+
+def test_winner_pool_backward_keeps_float32_accuracy_far_from_zero():
+    """In float32, with the last LayerNorm's inputs far from zero (their mean 1000 times their spread), the gradients
+    through `_WinnerPool` are as close to float64's as autograd's dense float32 path is (twice its error at most, plus
+    1e-6 of the norm): the last layer's backward does not lose digits to the row means it never forms."""
+    torch.manual_seed(0)
+    enc = PointCloudEncoder(3, (16, 32, 24), 8)
+    for p in enc.parameters():
+        torch.nn.init.normal_(p)
+    with torch.no_grad():
+        enc.point_mlp[-3].bias.add_(1000.0 * enc.point_mlp[-3].weight.abs().sum())
+    points = torch.randn(5, 40, 3)
+    upstream = torch.randn(5, 24)
+    params = list(enc.point_mlp.parameters())
+    got = torch.autograd.grad(_winner_pool(enc, points), params, upstream)
+    dense32 = torch.autograd.grad(torch.max(enc.point_mlp(points), dim=1).values, params, upstream)
+    enc64 = copy.deepcopy(enc).double()
+    exact = torch.autograd.grad(
+        torch.max(enc64.point_mlp(points.double()), dim=1).values, list(enc64.point_mlp.parameters()), upstream.double()
+    )
+    for (name, _), a, d, e in zip(enc.point_mlp.named_parameters(), got, dense32, exact, strict=True):
+        err, dense_err = (float((t.double() - e).norm()) for t in (a, d))
+        assert err <= 2 * dense_err + 1e-6 * float(e.norm()), (name, err, dense_err)
 
 
 @pytest.mark.parametrize("reuse", [True, False])

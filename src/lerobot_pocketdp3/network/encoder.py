@@ -6,6 +6,8 @@ pointcloud (B, T, N, C), state (B, T, S) -> condition (B, G), G = T * (encoder_o
 from __future__ import annotations
 
 import functools
+import logging
+import time
 from typing import NamedTuple
 
 import einops
@@ -15,6 +17,8 @@ from torch import Tensor, nn
 from ..configuration_pocketdp3 import PocketDP3Config
 from .compiled import call_compiled, compile_static
 
+logger = logging.getLogger(__name__)
+
 
 class Winners(NamedTuple):
     """The winning points of a batch's max-pool, found without autograd (:meth:`PointCloudEncoder._winners_no_grad`).
@@ -22,8 +26,9 @@ class Winners(NamedTuple):
     positive (B, C') bool: the channel's maximum is > 0 (or NaN); winners (K,): sorted flat indices into the B * N
     points of the points that hold some positive channel's maximum, each once; slots (B, C'): for each positive
     channel, the row in `winners` of a point holding its maximum (0 where not positive); maxima (B, C'): each
-    channel's maximum before the last ReLU; pre_norm: each layer's Linear output at the winners, (K, C_l) per layer,
-    when asked for (else empty).
+    channel's maximum before the last ReLU. When asked for (else empty): pre_norm, each layer's Linear output at the
+    winners, (K, C_l) per layer but the last; last_normalized (B, C'), the last LayerNorm's normalized input (before
+    its scale and shift) at each channel's arg-max point; last_rstd (K,), the last LayerNorm's 1 / std at each winner.
     """
 
     positive: Tensor
@@ -31,6 +36,8 @@ class Winners(NamedTuple):
     slots: Tensor
     maxima: Tensor
     pre_norm: list[Tensor]
+    last_normalized: Tensor
+    last_rstd: Tensor
 
 
 class PointCloudEncoder(nn.Module):
@@ -49,9 +56,9 @@ class PointCloudEncoder(nn.Module):
 
     On a CPU in float32 (no autocast) the winners' features are not recomputed (:class:`_WinnerPool`): the pooled
     features are the search's maxima, and the backward pass goes through the layers from the Linear outputs the
-    search kept at the winning points, so their matrix products run once, in the backward, and the last LayerNorm's
-    backward uses that each winning point gets gradient in few channels. Under autocast (bf16) the winners are
-    recomputed with autograd.
+    search kept at the winning points, so their matrix products run once, in the backward; the last layer's
+    backward uses that each winning point gets gradient in few channels (:func:`_last_layer_backward`). Under
+    autocast (bf16) the winners are recomputed with autograd.
     """
 
     def __init__(
@@ -132,6 +139,8 @@ class PointCloudEncoder(nn.Module):
                 found.maxima,
                 found.slots,
                 found.positive,
+                found.last_normalized,
+                found.last_rstd,
                 winner_points,
                 *found.pre_norm,
                 *self.point_mlp.parameters(),
@@ -150,35 +159,36 @@ class PointCloudEncoder(nn.Module):
         )
 
     def _winners_no_grad(self, points: Tensor, keep_pre_norm: bool = False, bucket: int = 1) -> Winners:
-        """The arg-max points of the max-pool without autograd, found without an arg-max reduction (CPU).
+        """The arg-max points of the max-pool without autograd, chunk by chunk of clouds (CPU).
 
-        points (B, N, C) -> :class:`Winners`; with `keep_pre_norm` each layer's Linear output at the winners too.
-        With `bucket`, `winners` and the kept outputs are padded to K' rows, a multiple of it, by copies of their
-        first row (no slot points at them).
+        points (B, N, C) -> :class:`Winners`; with `keep_pre_norm` also what :class:`_WinnerPool` backpropagates
+        from: each layer's Linear output at the winners but the last layer's, and the last LayerNorm's normalized
+        input at the arg-max entries and 1 / std at the winners. With `bucket`, `winners` and the kept rows are
+        padded to K' rows, a multiple of it, by copies of their first row (no slot points at them).
 
-        Per chunk of clouds the maxima come from `amax` (on the CPU this was chosen on, torch's arg-max reduction
-        over the points was the slower way; which is faster depends on the CPU, docs/benchmarks.md), and each
-        channel's arg-max is the first point whose value equals its maximum (the same
-        float on both sides, so the test is exact; of tied points the first, as `torch.max` picks it): the
-        largest of the points' reversed positions where the value equals the maximum. A chunk with NaN
-        features takes `torch.max`'s arg-max instead, so that they reach the loss as in the dense path.
+        Each channel's arg-max is its first point holding the maximum, as `torch.max` picks it among tied points.
+        The eager search takes it from `torch.max` or from `amax` and an equality pass (the first point whose value
+        equals the maximum: the same float on both sides, so the test is exact), whichever is faster on this CPU
+        (:func:`_equality_search_is_faster`); the compiled search fuses the second way. A chunk with NaN features
+        takes `torch.max`'s arg-max, so that they reach the loss as in the dense path.
         """
         b, n = points.shape[:2]
         clouds_per_chunk = max(1, self.CPU_CHUNK_POINTS // n)
         reversed_positions = torch.arange(n, 0, -1, dtype=torch.float32).view(1, n, 1)  # n - i at point i, exact
-        positive, winners, slots, maxima_per_chunk = [], [], [], []
-        # The kept outputs go straight into buffers of at most one row per point and positive channel, padding
+        positive, winners, slots, maxima_per_chunk, normalized_per_chunk = [], [], [], [], []
+        # The kept rows go straight into buffers of at most one row per point and positive channel, padding
         # included (no concatenation of the chunks' rows: on a CPU each copy of them is a pass through memory).
         widths = [layer.out_features for layer in list(self.point_mlp)[::3]]
         capacity = min(b * n, b * widths[-1]) + bucket - 1
-        kept = [torch.empty(capacity, w, dtype=points.dtype) for w in widths] if keep_pre_norm else []
+        kept = [torch.empty(capacity, w, dtype=points.dtype) for w in widths[:-1]] if keep_pre_norm else []
+        kept_rstd = torch.empty(capacity if keep_pre_norm else 0, dtype=points.dtype)
         found = 0
         with torch.no_grad():
             for first in range(0, b, clouds_per_chunk):
                 chunk = points[first : first + clouds_per_chunk]
                 bc = chunk.shape[0]
                 if self.winner_search == "compile":
-                    maxima, indices, pre_norm = call_compiled(
+                    maxima, indices, last = call_compiled(
                         _compiled_search(),
                         "pointnet_winner_search",
                         self.point_mlp,
@@ -187,8 +197,8 @@ class PointCloudEncoder(nn.Module):
                         keep_pre_norm,
                     )
                 else:
-                    maxima, indices, pre_norm = _maxima_and_first_arg_max(
-                        self.point_mlp, chunk, reversed_positions, keep_pre_norm
+                    maxima, indices, last = _maxima_and_first_arg_max(
+                        self.point_mlp, chunk, reversed_positions, keep_pre_norm, arg_max="auto"
                     )
                 # (the count of a nonzero, not a scalar read-back, which tests/test_modeling_sync.py counts as a sync)
                 if maxima.isnan().view(-1).nonzero().numel() != 0:
@@ -206,12 +216,18 @@ class PointCloudEncoder(nn.Module):
                 maxima_per_chunk.append(maxima)
                 winners.append(rows + first * n)
                 slots.append(slot)
-                for buffer, z in zip(kept, pre_norm, strict=True):
-                    torch.index_select(z.reshape(bc * n, -1), 0, rows, out=buffer[found : found + rows.numel()])
+                if keep_pre_norm:
+                    *pre_norm, z, mean, rstd = last
+                    for buffer, z_l in zip(kept, pre_norm, strict=True):
+                        torch.index_select(z_l.reshape(bc * n, -1), 0, rows, out=buffer[found : found + rows.numel()])
+                    torch.index_select(rstd.reshape(bc * n), 0, rows, out=kept_rstd[found : found + rows.numel()])
+                    at = indices.unsqueeze(1)  # (bc, 1, C')
+                    z_at, mean_at, rstd_at = (torch.gather(t.expand_as(z), 1, at) for t in (z, mean, rstd))
+                    normalized_per_chunk.append(((z_at - mean_at) * rstd_at).squeeze(1))  # (bc, C')
                 found += rows.numel()
             pad = -found % bucket
             winners = torch.cat([*winners, winners[0][:1].expand(pad)])  # (K',)
-            for buffer in kept:
+            for buffer in [*kept, kept_rstd] if keep_pre_norm else []:
                 buffer[found : found + pad] = buffer[0]
         return Winners(
             torch.cat(positive),
@@ -219,6 +235,8 @@ class PointCloudEncoder(nn.Module):
             torch.cat(slots),
             torch.cat(maxima_per_chunk),
             [buffer[: found + pad] for buffer in kept],
+            torch.cat(normalized_per_chunk) if keep_pre_norm else torch.empty(0, dtype=points.dtype),
+            kept_rstd[: found + pad],
         )
 
     def _pool_per_channel_winners(self, points: Tensor, indices: Tensor) -> Tensor:
@@ -249,33 +267,79 @@ def _point_features(point_mlp: nn.Sequential, x: Tensor, pre_norm: list[Tensor] 
 
 
 def _maxima_and_first_arg_max(
-    point_mlp: nn.Sequential, points: Tensor, reversed_positions: Tensor, keep_pre_norm: bool = False
+    point_mlp: nn.Sequential,
+    points: Tensor,
+    reversed_positions: Tensor,
+    keep_pre_norm: bool = False,
+    arg_max: str = "equality",
 ) -> tuple[Tensor, Tensor, list[Tensor]]:
     """points (B, N, C) -> each channel's maximum over the points (B, C') and its first arg-max (B, C'), before the
-    last ReLU, and with `keep_pre_norm` each layer's Linear output (B, N, C_l) (else an empty list);
-    `reversed_positions` (1, N, 1) float32 holds N - i at point i."""
-    pre_norm: list[Tensor] | None = [] if keep_pre_norm else None
-    x = _point_features(point_mlp, points, pre_norm)
+    last ReLU, and with `keep_pre_norm` a list: each layer's Linear output (B, N, C_l), the last one's included, then
+    the last LayerNorm's mean and 1 / std (B, N, 1) (else an empty list); `reversed_positions` (1, N, 1) float32
+    holds N - i at point i. `arg_max`: "equality" (:func:`_first_equal_to_max`, what the compiled search fuses) or
+    "auto" (that or torch.max's arg-max, whichever :func:`_equality_search_is_faster` finds faster here)."""
+    pre_norm: list[Tensor] = []
+    layers = list(point_mlp)
+    x = points
+    for i in range(0, len(layers) - 3, 3):  # every layer but the last: Linear, LayerNorm, ReLU in place
+        x = layers[i](x)
+        if keep_pre_norm:
+            pre_norm.append(x)
+        x = layers[i + 1](x).relu_()
+    z = layers[-3](x)  # the last Linear
+    norm = layers[-2]
+    x, mean, rstd = torch.native_layer_norm(z, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+    if arg_max == "auto" and not _equality_search_is_faster(tuple(x.shape), x.dtype, torch.get_num_threads()):
+        maxima, indices = torch.max(x, dim=1)  # (B, C'), the first arg-max
+    else:
+        maxima, indices = _first_equal_to_max(x, reversed_positions)
+    return maxima, indices, [*pre_norm, z, mean, rstd] if keep_pre_norm else []
+
+
+def _first_equal_to_max(x: Tensor, reversed_positions: Tensor) -> tuple[Tensor, Tensor]:
+    """x (B, N, C') -> each channel's maximum (B, C') and the first point equal to it (B, C'), from `amax` and an
+    equality pass: torch.max's values and arg-max, NaN aside. `reversed_positions` (1, N, 1) holds N - i at point i."""
     maxima = x.amax(dim=1)  # (B, C')
     at_max = x == maxima.unsqueeze(1)  # (B, N, C')
-    indices = points.shape[1] - torch.where(at_max, reversed_positions, 0).amax(dim=1).long()
-    return maxima, indices, pre_norm or []
+    return maxima, x.shape[1] - torch.where(at_max, reversed_positions, 0).amax(dim=1).long()
+
+
+@functools.cache
+def _equality_search_is_faster(shape: tuple[int, ...], dtype: torch.dtype, threads: int) -> bool:
+    """Whether, for features (B, N, C') of this shape and dtype at this thread count, :func:`_first_equal_to_max`
+    is faster on this CPU than torch.max's arg-max reduction over the points. Both give the same maxima and points;
+    which is faster depends on the CPU (docs/benchmarks.md), so each process times them once per shape: the best of
+    five runs each on random features, taking turns (a few milliseconds)."""
+    x = torch.randn(shape).to(dtype)
+    reversed_positions = torch.arange(shape[1], 0, -1, dtype=torch.float32).view(1, shape[1], 1)
+    candidates = {"equality": lambda: _first_equal_to_max(x, reversed_positions), "torch.max": lambda: x.max(dim=1)}
+    best = dict.fromkeys(candidates, float("inf"))
+    with torch.no_grad():
+        for round_ in range(6):  # the first round warms up
+            for name, run in candidates.items():
+                start = time.perf_counter()
+                run()
+                if round_ > 0:
+                    best[name] = min(best[name], time.perf_counter() - start)
+    logger.debug("PocketDP3: first arg-max over %s %s features: %s", shape, dtype, best)
+    return best["equality"] <= best["torch.max"]
 
 
 class _WinnerPool(torch.autograd.Function):
     """The max-pooled features (B, C') through the winning points, backpropagated from the search's activations.
 
-    ``apply(point_mlp, maxima, slots, positive, points, z_1, ..., z_L, *point_mlp.parameters())``: the search's
-    maxima, slots and positive (B, C') (:class:`Winners`), the winning points (K, C) and each layer's Linear output
-    z_l (K, C_l) at them, as the search computed them (float32, no autocast).
+    ``apply(point_mlp, maxima, slots, positive, last_normalized, last_rstd, points, z_1, ..., z_{L-1},
+    *point_mlp.parameters())``: the search's :class:`Winners` (maxima, slots, positive (B, C'); the last LayerNorm's
+    normalized input at the arg-max entries (B, C') and its 1 / std at the winners (K,)), the winning points (K, C)
+    and the Linear output z_l (K, C_l) at them of every layer but the last, as the search computed them (float32, no
+    autocast).
 
     Forward: the pooled features after the last ReLU, `maxima` where `positive` (else 0): the dense path's values.
     Backward: the gradient of channel j of cloud b lands on the last layer's output at row `slots[b, j]`, channel j
-    (a few channels per row); the last LayerNorm's backward takes that sparsity into account (per row, two sums over
-    those entries, then one dense pass over z_L), the earlier layers go through autograd's own LayerNorm backward
-    with their LayerNorm and ReLU recomputed from z_l (elementwise), and every layer's Linear gets its weight and bias
-    gradients from the kept inputs. The gradients are those of the dense path up to float rounding; the points get
-    none.
+    (a few channels per row), and the last layer's backward works from those entries (:func:`_last_layer_backward`);
+    the earlier layers go through autograd's own LayerNorm backward with their LayerNorm and ReLU recomputed from z_l
+    (elementwise), and each of their Linears gets its weight and bias gradients from the kept inputs. The gradients
+    are those of the dense path up to float rounding; the points get none.
     """
 
     @staticmethod
@@ -289,57 +353,107 @@ class _WinnerPool(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: Tensor):
-        slots, positive, points, *saved = ctx.saved_tensors
+        slots, positive, last_normalized, last_rstd, points, *saved = ctx.saved_tensors
         n_layers = ctx.n_layers
-        pre_norm, params = saved[:n_layers], saved[n_layers:]
+        last = n_layers - 1
+        pre_norm, params = saved[:last], saved[last:]
         # Each layer's input: the points, then the ReLU of the previous LayerNorm (recomputed from its z).
         inputs, stats = [points], []
-        for i in range(n_layers - 1):
+        for i in range(last):
             weight, bias = params[4 * i + 2], params[4 * i + 3]
             normed, mean, rstd = torch.native_layer_norm(pre_norm[i], (weight.numel(),), weight, bias, ctx.eps[i])
             inputs.append(normed.relu_())
             stats.append((mean, rstd))
         grads: list[Tensor | None] = [None] * len(params)
-        last = n_layers - 1
-        dz, grads[4 * last + 2], grads[4 * last + 3] = _sparse_layer_norm_backward(
-            grad * positive, slots, pre_norm[last], params[4 * last + 2], ctx.eps[last]
+        dh, *grads[4 * last : 4 * last + 4] = _last_layer_backward(
+            grad * positive,
+            slots,
+            last_normalized,
+            last_rstd,
+            inputs[last],
+            params[4 * last],
+            params[4 * last + 1],
+            params[4 * last + 2],
+            input_grad=last > 0,
         )
-        for i in reversed(range(n_layers)):
-            if i < last:
-                norm_w, norm_b = params[4 * i + 2], params[4 * i + 3]
-                mean, rstd = stats[i]
-                dz, grads[4 * i + 2], grads[4 * i + 3] = torch.ops.aten.native_layer_norm_backward(
-                    grad, pre_norm[i], [norm_w.numel()], mean, rstd, norm_w, norm_b, [True, True, True]
-                )  # (K, C_l), (C_l,), (C_l,)
+        for i in reversed(range(last)):
+            grad = torch.ops.aten.threshold_backward(dh, inputs[i + 1], 0)  # through layer i's ReLU
+            norm_w, norm_b = params[4 * i + 2], params[4 * i + 3]
+            mean, rstd = stats[i]
+            dz, grads[4 * i + 2], grads[4 * i + 3] = torch.ops.aten.native_layer_norm_backward(
+                grad, pre_norm[i], [norm_w.numel()], mean, rstd, norm_w, norm_b, [True, True, True]
+            )  # (K, C_l), (C_l,), (C_l,)
             grads[4 * i] = dz.t() @ inputs[i]  # (C_l, C_{l-1})
             grads[4 * i + 1] = dz.sum(0)
-            if i > 0:  # through the previous layer's ReLU: (K, C_{l-1})
-                grad = torch.ops.aten.threshold_backward(dz @ params[4 * i], inputs[i], 0)
-        return None, None, None, None, None, *([None] * n_layers), *grads
+            if i > 0:
+                dh = dz @ params[4 * i]  # (K, C_{l-1})
+        return None, None, None, None, None, None, None, *([None] * last), *grads
 
 
-def _sparse_layer_norm_backward(
-    pooled_grad: Tensor, slots: Tensor, z: Tensor, weight: Tensor, eps: float
-) -> tuple[Tensor, Tensor, Tensor]:
-    """LayerNorm's backward where the output's gradient is `pooled_grad[b, j]` at row `slots[b, j]`, channel j, and
-    0 elsewhere: pooled_grad, slots (B, C), the LayerNorm's input z (K, C) -> dz (K, C), d_weight (C,), d_bias (C,).
+def _last_layer_backward(
+    pooled_grad: Tensor,
+    slots: Tensor,
+    normalized: Tensor,
+    rstd: Tensor,
+    h: Tensor,
+    weight: Tensor,
+    bias: Tensor,
+    norm_weight: Tensor,
+    input_grad: bool = True,
+) -> tuple[Tensor | None, Tensor, Tensor, Tensor, Tensor]:
+    """The backward of y = LayerNorm(h W^T + b) where y's gradient is `pooled_grad[b, j]` at row `slots[b, j]`,
+    channel j, and 0 elsewhere, without forming z = h W^T + b or its dense gradient.
 
-    With x = (z - mean) * rstd per row and g the weighted output gradient (weight * its gradient), LayerNorm's input
-    gradient is rstd * (g - mean(g) - x * mean(g * x)): the two row means are sums over the row's few entries, and the
-    dense part is affine in x, computed in place over it.
+    pooled_grad, slots, normalized (B, C): the gradient entries, their rows, x = (z - mean) * rstd at them; rstd (K,)
+    the LayerNorm's 1 / std per row; h (K, H) the layer's input; weight (C, H), bias (C,), norm_weight (C,) ->
+    dh (K, H) (None without `input_grad`), d_weight (C, H), d_bias (C,), d_norm_weight (C,), d_norm_bias (C,).
+
+    With g the weighted entries (norm_weight * their gradient, S = rstd * g per entry) and per row k the sums
+    s_g, s_gx of g and g * x over its entries, LayerNorm's input gradient is dz_k = S_k + a_k 1 + c_k x_k / rstd_k,
+    a_k = -rstd_k s_g / C, c_k = -rstd_k^2 s_gx / C. Since x_k / rstd_k = W~ h_k + b~, with W~ and b~ the weight's
+    rows and the bias centered over the C channels (the row mean of z is the mean of W's rows times h_k plus that of
+    b), every dense term is a product with h: dW = S^T h + [W~ b~ 1] P^T and dh = S W + A Q, where
+    A = [c * h, c, a] (K, H + 2), P = h^T A and Q = [W~ b~ 1]^T W. The matrix products are over H x H (plus two)
+    instead of C x H, and the sparse products gather one row per entry.
     """
-    k, c = z.shape
-    # x, its row means and rstds in one pass (LayerNorm's kernel; with unit scale and zero shift, its fast path)
-    x, _, rstd = torch.native_layer_norm(z, (c,), torch.ones_like(weight), torch.zeros_like(weight), eps)
-    rows, cols = slots.reshape(-1), torch.arange(c).expand_as(slots).reshape(-1)
-    x_at = x[rows, cols].view_as(slots)  # (B, C), at the entries
-    d_bias, d_weight = pooled_grad.sum(0), (pooled_grad * x_at).sum(0)
-    g = pooled_grad * weight  # (B, C)
-    sum_g = torch.zeros(k, dtype=z.dtype).index_add_(0, rows, g.reshape(-1)).unsqueeze(1)  # (K, 1)
-    sum_gx = torch.zeros(k, dtype=z.dtype).index_add_(0, rows, (g * x_at).reshape(-1)).unsqueeze(1)
-    dz = x.mul_(rstd * sum_gx / -c).add_(rstd * sum_g / -c)  # (K, C), in x's memory
-    dz.index_put_((rows, cols), (g * rstd[slots, 0]).reshape(-1), accumulate=True)
-    return dz, d_weight, d_bias
+    k, width = h.shape
+    b, c = slots.shape
+    d_norm_bias, d_norm_weight = pooled_grad.sum(0), (pooled_grad * normalized).sum(0)
+    g = pooled_grad * norm_weight  # (B, C)
+    rows = slots.reshape(-1)
+    row_sums = torch.zeros(2, k, dtype=h.dtype)
+    row_sums[0].index_add_(0, rows, g.reshape(-1))
+    row_sums[1].index_add_(0, rows, (g * normalized).reshape(-1))
+    a = rstd * row_sums[0] / -c  # (K,)
+    scale = rstd * rstd * row_sums[1] / -c  # (K,)
+    entries = g * rstd[slots]  # S at the entries (B, C)
+    centered = torch.cat(
+        [weight - weight.mean(0), (bias - bias.mean()).unsqueeze(1), torch.ones_like(bias)[:, None]], 1
+    )
+    aug = torch.empty(k, width + 2, dtype=h.dtype)  # A
+    torch.mul(h, scale.unsqueeze(1), out=aug[:, :width])
+    aug[:, width], aug[:, width + 1] = scale, a
+    p = h.t() @ aug  # (H, H + 2)
+    # S^T h: for each channel, the sum over clouds of its entry times its row of h
+    sparse_w = nn.functional.embedding_bag(
+        slots.t().reshape(-1), h, torch.arange(0, b * c, b), mode="sum", per_sample_weights=entries.t().reshape(-1)
+    )  # (C, H)
+    d_weight = sparse_w.addmm_(centered, p.t())
+    d_bias = entries.sum(0) + centered @ torch.cat([p[:, width], aug[:, width:].sum(0)])
+    if not input_grad:
+        return None, d_weight, d_bias, d_norm_weight, d_norm_bias
+    # S W: for each row, the sum over its entries of the entry times its channel's row of W
+    order = torch.argsort(rows, stable=True)
+    counts = torch.bincount(rows, minlength=k)
+    channels = torch.arange(c).repeat(b)
+    dh = nn.functional.embedding_bag(
+        channels[order],
+        weight.detach(),
+        counts.cumsum(0) - counts,
+        mode="sum",
+        per_sample_weights=entries.reshape(-1)[order],
+    )  # (K, H)
+    return dh.addmm_(aug, centered.t() @ weight), d_weight, d_bias, d_norm_weight, d_norm_bias
 
 
 @functools.cache
