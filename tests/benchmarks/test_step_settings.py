@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.step_settings import CPU_ONLY, SETTINGS, measure
+from benchmarks.revision import Worker
+from benchmarks.step_settings import CPU_ONLY, SETTINGS, baseline_name, measure
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -57,3 +58,20 @@ def test_bad_counts_are_one_clear_error(bad):
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 2
     assert "must be >= 1" in proc.stderr
+
+
+def test_a_baseline_revision_takes_its_turn_from_a_worker_of_its_own():
+    """`--baseline-rev`: that revision's default steps in its own process, round by round with the settings (here
+    the working tree's own, `Worker(None)`, so that no revision is extracted)."""
+    with Worker(None) as worker:
+        times = measure(2, "cpu", False, rounds=2, per_round=1, warmup=1, baseline=worker, threads=1)
+        name = baseline_name(worker)
+    assert set(times) == set(SETTINGS) | {name}
+    assert len(times[name]) == 2 and all(t > 0 for t in times[name])
+
+
+def test_an_unknown_baseline_revision_is_one_clear_error():
+    cmd = [sys.executable, "-m", "benchmarks.step_settings", "--quick", "--baseline-rev", "no-such-revision-here"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "no-such-revision-here" in proc.stderr and "Traceback" not in proc.stderr
