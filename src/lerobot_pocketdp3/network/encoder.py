@@ -195,10 +195,11 @@ class PointCloudEncoder(nn.Module):
                         chunk,
                         reversed_positions,
                         keep_pre_norm,
+                        "equality",
                     )
                 else:
                     maxima, indices, last = _maxima_and_first_arg_max(
-                        self.point_mlp, chunk, reversed_positions, keep_pre_norm, arg_max="auto"
+                        self.point_mlp, chunk, reversed_positions, keep_pre_norm
                     )
                 # (the count of a nonzero, not a scalar read-back, which tests/test_modeling_sync.py counts as a sync)
                 if maxima.isnan().view(-1).nonzero().numel() != 0:
@@ -271,13 +272,14 @@ def _maxima_and_first_arg_max(
     points: Tensor,
     reversed_positions: Tensor,
     keep_pre_norm: bool = False,
-    arg_max: str = "equality",
+    arg_max: str = "auto",
 ) -> tuple[Tensor, Tensor, list[Tensor]]:
     """points (B, N, C) -> each channel's maximum over the points (B, C') and its first arg-max (B, C'), before the
     last ReLU, and with `keep_pre_norm` a list: each layer's Linear output (B, N, C_l), the last one's included, then
     the last LayerNorm's mean and 1 / std (B, N, 1) (else an empty list); `reversed_positions` (1, N, 1) float32
-    holds N - i at point i. `arg_max`: "equality" (:func:`_first_equal_to_max`, what the compiled search fuses) or
-    "auto" (that or torch.max's arg-max, whichever :func:`_equality_search_is_faster` finds faster here)."""
+    holds N - i at point i. `arg_max`: "torch.max" (its arg-max reduction), "equality" (:func:`_first_equal_to_max`,
+    what the compiled search runs: compiled, torch.max's reduction does not always keep the first of tied points) or
+    "auto" (whichever of the two :func:`_equality_search_is_faster` finds faster here, for the eager search)."""
     pre_norm: list[Tensor] = []
     layers = list(point_mlp)
     x = points
@@ -289,7 +291,10 @@ def _maxima_and_first_arg_max(
     z = layers[-3](x)  # the last Linear
     norm = layers[-2]
     x, mean, rstd = torch.native_layer_norm(z, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
-    if arg_max == "auto" and not _equality_search_is_faster(tuple(x.shape), x.dtype, torch.get_num_threads()):
+    if arg_max == "auto":
+        faster = _equality_search_is_faster(tuple(x.shape), x.dtype, torch.get_num_threads())
+        arg_max = "equality" if faster else "torch.max"
+    if arg_max == "torch.max":
         maxima, indices = torch.max(x, dim=1)  # (B, C'), the first arg-max
     else:
         maxima, indices = _first_equal_to_max(x, reversed_positions)
