@@ -86,17 +86,13 @@ def test_no_grad_pass_gives_the_dense_max_pool(n_points, batch_size):
 
 @pytest.mark.parametrize("case", ["ties", "nan", "inf"])
 @pytest.mark.parametrize("dtype", [None, torch.bfloat16])
-@pytest.mark.parametrize(
-    "search", ["eager, equality", "eager, torch.max", pytest.param("compile", marks=pytest.mark.slow)]
-)
-def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(monkeypatch, case, dtype, search):
-    """The CPU winner search, eager (amax and the first point equal to it, or torch.max's arg-max: whichever this CPU
-    runs faster) or compiled, picks torch.max's arg-max point for every positive channel, each winner once and in
+@pytest.mark.parametrize("search", ["eager", pytest.param("compile", marks=pytest.mark.slow)])
+def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype, search):
+    """The CPU winner search, eager (amax per block of points, torch.max over the blocks) or compiled (amax and the
+    first point equal to it), picks torch.max's arg-max point for every positive channel, each winner once and in
     order, also with exactly tied points (duplicated points, the first kept), a NaN feature (taken by torch.max's
     arg-max, as the dense path) and an inf one (equal to its maximum)."""
-    equality = search != "eager, torch.max"
-    monkeypatch.setattr(encoder_module, "_equality_search_is_faster", lambda *key: equality)
-    enc = _policy(n_points=512, pointnet_winner_search=search.split(",")[0]).model.obs_encoder.pointcloud
+    enc = _policy(n_points=512, pointnet_winner_search=search).model.obs_encoder.pointcloud
     enc.CPU_CHUNK_POINTS = 1024  # two clouds per chunk: the chunks' offsets are part of the check
     config = make_config(n_points=512)
     points = make_batch(config, 6)["observation.pointcloud"].flatten(0, 1)[..., : config.point_channels].clone()
@@ -119,24 +115,30 @@ def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(monkeypatch, case, 
     assert tied[positive].any()  # some channel's maximum is at a tied point: the tie rule is exercised
 
 
-def test_arg_max_choice_is_timed_once_per_shape_dtype_and_thread_count(monkeypatch):
-    """The eager search's choice between the equality pass and torch.max is timed on the first chunk of a shape,
-    dtype and thread count (five timed runs of each after a warm-up run), and then reused without timing again."""
-    runs = []
-    real = encoder_module._first_equal_to_max
-    monkeypatch.setattr(encoder_module, "_first_equal_to_max", lambda *a: runs.append(1) or real(*a))
-    choose = encoder_module._equality_search_is_faster
-    choose.cache_clear()
-    try:
-        assert isinstance(choose((2, 64, 8), torch.float32, 1), bool)
-        assert len(runs) == 6
-        choose((2, 64, 8), torch.float32, 1)
-        assert len(runs) == 6  # cached
-        choose((2, 64, 8), torch.float32, 2)
-        choose((2, 64, 8), torch.bfloat16, 1)
-        assert len(runs) == 18  # another thread count, another dtype: timed again
-    finally:
-        choose.cache_clear()
+@pytest.mark.parametrize("n", [512, 48, 300])
+@pytest.mark.parametrize("values", ["random", "ties", "bf16-rounded", "infinities"])
+def test_first_max_by_blocks_is_torch_max(n, values):
+    """The eager search's arg-max (`amax` per block of points, torch.max over the block maxima and then within one
+    block) is torch.max over the points: the same maxima and the same first arg-max, with tied points (duplicated,
+    or many equal after bf16 rounding), infinities, and a point count that is not a multiple of the block (torch.max
+    itself)."""
+    g = torch.Generator().manual_seed(n)
+    x = torch.randn(3, n, 40, generator=g)
+    if values == "ties":
+        x[:, n // 2 : n // 2 + 8] = x[:, 1:9]
+        x[:, -1] = x[:, 2]
+    if values == "bf16-rounded":
+        x = x.bfloat16().float()
+    if values == "infinities":
+        x[0, 5, :10] = float("inf")
+        x[1, 7, :10] = float("inf")
+        x[1, n - 3, :10] = float("inf")
+        x[2, :, 20:] = float("-inf")
+    want = torch.max(x, dim=1)
+    got = encoder_module._first_max_by_blocks(x)
+    assert torch.equal(got[0], want.values) and torch.equal(got[1], want.indices)
+    if values != "random":  # the tie rule is exercised: some maxima are held by several points
+        assert ((x == want.values.unsqueeze(1)).sum(1) > 1).any()
 
 
 # Tolerances. fp32: the loss is the same number and the gradients differ only by the summation order of the

@@ -6,8 +6,6 @@ pointcloud (B, T, N, C), state (B, T, S) -> condition (B, G), G = T * (encoder_o
 from __future__ import annotations
 
 import functools
-import logging
-import time
 from typing import NamedTuple
 
 import einops
@@ -16,8 +14,6 @@ from torch import Tensor, nn
 
 from ..configuration_pocketdp3 import PocketDP3Config
 from .compiled import call_compiled, compile_static
-
-logger = logging.getLogger(__name__)
 
 
 class Winners(NamedTuple):
@@ -167,10 +163,11 @@ class PointCloudEncoder(nn.Module):
         padded to K' rows, a multiple of it, by copies of their first row (no slot points at them).
 
         Each channel's arg-max is its first point holding the maximum, as `torch.max` picks it among tied points.
-        The eager search takes it from `torch.max` or from `amax` and an equality pass (the first point whose value
-        equals the maximum: the same float on both sides, so the test is exact), whichever is faster on this CPU
-        (:func:`_equality_search_is_faster`); the compiled search fuses the second way. A chunk with NaN features
-        takes `torch.max`'s arg-max, so that they reach the loss as in the dense path.
+        The eager search reduces blocks of points by `amax` and runs torch.max's arg-max over the blocks' maxima and
+        then over one block (:func:`_first_max_by_blocks`); the compiled search fuses `amax` and an equality pass
+        (:func:`_first_equal_to_max`: the first point whose value equals the maximum, the same float on both sides,
+        so the test is exact). A chunk with NaN features takes `torch.max`'s arg-max over all its points, so that
+        they reach the loss as in the dense path.
         """
         b, n = points.shape[:2]
         clouds_per_chunk = max(1, self.CPU_CHUNK_POINTS // n)
@@ -272,14 +269,14 @@ def _maxima_and_first_arg_max(
     points: Tensor,
     reversed_positions: Tensor,
     keep_pre_norm: bool = False,
-    arg_max: str = "auto",
+    arg_max: str = "blocks",
 ) -> tuple[Tensor, Tensor, list[Tensor]]:
     """points (B, N, C) -> each channel's maximum over the points (B, C') and its first arg-max (B, C'), before the
     last ReLU, and with `keep_pre_norm` a list: each layer's Linear output (B, N, C_l), the last one's included, then
     the last LayerNorm's mean and 1 / std (B, N, 1) (else an empty list); `reversed_positions` (1, N, 1) float32
-    holds N - i at point i. `arg_max`: "torch.max" (its arg-max reduction), "equality" (:func:`_first_equal_to_max`,
-    what the compiled search runs: compiled, torch.max's reduction does not always keep the first of tied points) or
-    "auto" (whichever of the two :func:`_equality_search_is_faster` finds faster here, for the eager search)."""
+    holds N - i at point i. `arg_max`: "blocks" (:func:`_first_max_by_blocks`, the eager search) or "equality"
+    (:func:`_first_equal_to_max`, the compiled search: compiled, torch.max's reduction does not always keep the first
+    of tied points)."""
     pre_norm: list[Tensor] = []
     layers = list(point_mlp)
     x = points
@@ -291,11 +288,8 @@ def _maxima_and_first_arg_max(
     z = layers[-3](x)  # the last Linear
     norm = layers[-2]
     x, mean, rstd = torch.native_layer_norm(z, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
-    if arg_max == "auto":
-        faster = _equality_search_is_faster(tuple(x.shape), x.dtype, torch.get_num_threads())
-        arg_max = "equality" if faster else "torch.max"
-    if arg_max == "torch.max":
-        maxima, indices = torch.max(x, dim=1)  # (B, C'), the first arg-max
+    if arg_max == "blocks":
+        maxima, indices = _first_max_by_blocks(x)  # (B, C'), the first arg-max
     else:
         maxima, indices = _first_equal_to_max(x, reversed_positions)
     return maxima, indices, [*pre_norm, z, mean, rstd] if keep_pre_norm else []
@@ -309,25 +303,20 @@ def _first_equal_to_max(x: Tensor, reversed_positions: Tensor) -> tuple[Tensor, 
     return maxima, x.shape[1] - torch.where(at_max, reversed_positions, 0).amax(dim=1).long()
 
 
-@functools.cache
-def _equality_search_is_faster(shape: tuple[int, ...], dtype: torch.dtype, threads: int) -> bool:
-    """Whether, for features (B, N, C') of this shape and dtype at this thread count, :func:`_first_equal_to_max`
-    is faster on this CPU than torch.max's arg-max reduction over the points. Both give the same maxima and points;
-    which is faster depends on the CPU (docs/benchmarks.md), so each process times them once per shape: the best of
-    five runs each on random features, taking turns (a few milliseconds)."""
-    x = torch.randn(shape).to(dtype)
-    reversed_positions = torch.arange(shape[1], 0, -1, dtype=torch.float32).view(1, shape[1], 1)
-    candidates = {"equality": lambda: _first_equal_to_max(x, reversed_positions), "torch.max": lambda: x.max(dim=1)}
-    best = dict.fromkeys(candidates, float("inf"))
-    with torch.no_grad():
-        for round_ in range(6):  # the first round warms up
-            for name, run in candidates.items():
-                start = time.perf_counter()
-                run()
-                if round_ > 0:
-                    best[name] = min(best[name], time.perf_counter() - start)
-    logger.debug("PocketDP3: first arg-max over %s %s features: %s", shape, dtype, best)
-    return best["equality"] <= best["torch.max"]
+def _first_max_by_blocks(x: Tensor, block: int = 16) -> tuple[Tensor, Tensor]:
+    """x (B, N, C') -> each channel's maximum (B, C') and its first arg-max (B, C'): torch.max's values and indices,
+    with its reduction over 1 / `block` of the points only. Each block of `block` consecutive points is reduced by
+    `amax` (one vectorized pass over x); torch.max over the blocks' maxima gives the first block holding the maximum,
+    which holds its first point; torch.max over that block's points gives it. N not a multiple of `block`: torch.max.
+    """
+    b, n, c = x.shape
+    if n % block:
+        return torch.max(x, dim=1)
+    block_maxima = x.view(b, n // block, block, c).amax(dim=2)  # (B, N / block, C')
+    maxima, first_block = torch.max(block_maxima, dim=1)  # (B, C')
+    start = first_block.unsqueeze(1) * block  # (B, 1, C')
+    _, within = torch.max(torch.gather(x, 1, start + torch.arange(block).view(1, block, 1)), dim=1)
+    return maxima, start.squeeze(1) + within
 
 
 class _WinnerPool(torch.autograd.Function):
