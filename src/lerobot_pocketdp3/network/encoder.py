@@ -377,7 +377,7 @@ class _WinnerPool(torch.autograd.Function):
             dz, grads[4 * i + 2], grads[4 * i + 3] = torch.ops.aten.native_layer_norm_backward(
                 grad, pre_norm[i], [norm_w.numel()], mean, rstd, norm_w, norm_b, [True, True, True]
             )  # (K, C_l), (C_l,), (C_l,)
-            grads[4 * i] = dz.t() @ inputs[i]  # (C_l, C_{l-1})
+            grads[4 * i] = (inputs[i].t() @ dz).t()  # (C_l, C_{l-1}); the faster order for few inputs
             grads[4 * i + 1] = dz.sum(0)
             if i > 0:
                 dh = dz @ params[4 * i]  # (K, C_{l-1})
