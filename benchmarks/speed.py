@@ -328,10 +328,14 @@ def run_eval(n_episodes: int, task: str, device: str, amp: bool, weights: str, v
     from lerobot.envs import make_env
     from lerobot.scripts.lerobot_eval import eval_policy
 
-    from lerobot_pocketdp3.envs import base, metaworld
+    from lerobot_pocketdp3.envs import metaworld
     from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
 
-    getattr(base, "close_idle_simulations", lambda: None)()  # a revision before kept simulators has none
+    try:
+        from lerobot_pocketdp3.envs import base
+    except ImportError:  # a revision before the envs' shared module (the default baseline) has none
+        base = None
+    getattr(base, "close_idle_simulations", lambda: None)()  # nor has a revision before kept simulators
     policy, same_weights = build_policy("tiny", device, weights)
     dev = torch.device(device)
     extra = {} if video_envs is None else {"video_envs": video_envs}
