@@ -598,21 +598,29 @@ def bench_eval(sides: Sides, n_episodes: int, task: str, amp: bool):
     from lerobot_pocketdp3.envs import TRAIN_VIDEO_ENVS
 
     kw = {"n_episodes": n_episodes, "task": task, "device": sides.device, "amp": amp, "weights": sides.weights("tiny")}
-    results = {
-        sides.base_name: sides.base.call("benchmarks.speed:run_eval", **kw),
-        "new": sides.new.call("benchmarks.speed:run_eval", **kw),
-    }
+    results, base_failed = {}, None
+    try:
+        results[sides.base_name] = sides.base.call("benchmarks.speed:run_eval", **kw)
+    except RevisionError as e:  # e.g. an env config older than the installed LeRobot's make_env
+        base_failed = str(e).strip().splitlines()[-1]
+        print(f"benchmarks.speed: the baseline's evaluation could not run, left out: {base_failed}", file=sys.stderr)
+    results["new"] = sides.new.call("benchmarks.speed:run_eval", **kw)
     if compat.ENVS_FROM_SIM_SETTINGS:  # LeRobot 0.7 records its videos from the RGB observation
         results[f"new, --env.video_envs={TRAIN_VIDEO_ENVS} (what lerobot-train's evaluations record)"] = sides.new.call(
             "benchmarks.speed:run_eval", **kw, video_envs=TRAIN_VIDEO_ENVS
         )
     sides.weights_shared &= all(r["same_weights"] for r in results.values())
     stages = list(dict.fromkeys(k for r in results.values() for k in r["stages_s"]))
-    base_wall = results[sides.base_name]["wall_s"]
+    base_wall = results[sides.base_name]["wall_s"] if base_failed is None else None
     rows = []
+    if base_failed is not None:
+        rows.append([f"{sides.base_name}: could not run ({base_failed})", "-", "-"] + ["-"] * len(stages))
+        results[sides.base_name] = {"error": base_failed}
     for name, r in results.items():
+        if "error" in r:
+            continue
         rows.append(
-            [name, fmt(r["wall_s"], 1), f"{r['wall_s'] / base_wall:.2f}x"]
+            [name, fmt(r["wall_s"], 1), f"{r['wall_s'] / base_wall:.2f}x" if base_wall else "-"]
             + [fmt(r["stages_s"][k], 1) if k in r["stages_s"] else "-" for k in stages]
         )
     return [["Implementation", "Wall (s)", "vs baseline"] + [f"{k} (s)" for k in stages]] + rows, results
