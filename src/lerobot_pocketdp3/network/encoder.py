@@ -436,7 +436,8 @@ def _last_layer_backward(
     d_bias = entries.sum(0) + centered @ torch.cat([p[:, width], aug[:, width:].sum(0)])
     if not input_grad:
         return None, d_weight, d_bias, d_norm_weight, d_norm_bias
-    # S W: for each row, the sum over its entries of the entry times its channel's row of W
+    # S W: for each row, the sum over its entries of the entry times its channel's row of W (W detached: with a
+    # weight that requires grad, embedding_bag runs its autograd variant, several times slower, even here)
     order = torch.argsort(rows, stable=True)
     counts = torch.bincount(rows, minlength=k)
     channels = torch.arange(c).repeat(b)
