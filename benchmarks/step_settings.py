@@ -72,19 +72,28 @@ def measure(
             )
             if not remote.call("info")["same_weights"]:
                 raise RuntimeError(f"the baseline {baseline.label} could not load the working tree's weights")
-            impls[baseline_name(baseline)] = remote
+            impls[baseline_name(baseline)] = _RemoteSteps(remote)
         for impl in impls.values():
-            impl.steps(warmup) if isinstance(impl, TrainingImpl) else impl.call("steps", n=warmup)
+            impl.steps(warmup)
         times: dict[str, list] = {n: [] for n in impls}
         for _ in range(rounds):
             for name, impl in impls.items():
-                times[name] += (
-                    impl.steps(per_round) if isinstance(impl, TrainingImpl) else impl.call("steps", n=per_round)
-                )
+                times[name] += impl.steps(per_round)
     return times
 
 
+class _RemoteSteps:
+    """A worker's TrainingImpl, stepped as the in-process ones are."""
+
+    def __init__(self, remote):
+        self.remote = remote
+
+    def steps(self, n: int) -> list[float]:
+        return self.remote.call("steps", n=n)
+
+
 def baseline_name(worker: Worker) -> str:
+    """The baseline setting's name in the results: ``baseline (<short revision>)``."""
     return f"baseline ({worker.label})"
 
 
