@@ -261,16 +261,18 @@ def test_winner_pool_backward_is_the_dense_paths(hidden_dims):
 
 
 def test_winner_pool_backward_keeps_float32_accuracy_far_from_zero():
-    """In float32, with the last LayerNorm's inputs far from zero (their mean 1000 times their spread), the gradients
-    through `_WinnerPool` are as close to float64's as autograd's dense float32 path is (twice its error at most, plus
-    1e-6 of the norm): the last layer's backward does not lose digits to the row means it never forms."""
+    """In float32, with the last LayerNorm's inputs far from zero (row means 1000 times a row's typical spread), the
+    gradients through `_WinnerPool` are as close to float64's as autograd's dense float32 path is (twice its error at
+    most, plus 1e-6 of the norm): the last layer's backward does not lose digits to the row means it never forms."""
     torch.manual_seed(0)
     enc = PointCloudEncoder(3, (16, 32, 24), 8)
     for p in enc.parameters():
         torch.nn.init.normal_(p)
-    with torch.no_grad():
-        enc.point_mlp[-3].bias.add_(1000.0 * enc.point_mlp[-3].weight.abs().sum())
     points = torch.randn(5, 40, 3)
+    with torch.no_grad():  # the same shift for every channel: LayerNorm's output is unchanged, its row means are not
+        linear_outputs = []
+        encoder_module._point_features(enc.point_mlp, points, linear_outputs)
+        enc.point_mlp[-3].bias.add_(1000.0 * linear_outputs[-1].std(-1).median())
     upstream = torch.randn(5, 24)
     params = list(enc.point_mlp.parameters())
     got = torch.autograd.grad(_winner_pool(enc, points), params, upstream)

@@ -171,7 +171,6 @@ class PointCloudEncoder(nn.Module):
         """
         b, n = points.shape[:2]
         clouds_per_chunk = max(1, self.CPU_CHUNK_POINTS // n)
-        reversed_positions = torch.arange(n, 0, -1, dtype=torch.float32).view(1, n, 1)  # n - i at point i, exact
         positive, winners, slots, maxima_per_chunk, normalized_per_chunk = [], [], [], [], []
         # The kept rows go straight into buffers of at most one row per point and positive channel, padding
         # included (no concatenation of the chunks' rows: on a CPU each copy of them is a pass through memory).
@@ -190,14 +189,11 @@ class PointCloudEncoder(nn.Module):
                         "pointnet_winner_search",
                         self.point_mlp,
                         chunk,
-                        reversed_positions,
                         keep_pre_norm,
                         "equality",
                     )
                 else:
-                    maxima, indices, last = _maxima_and_first_arg_max(
-                        self.point_mlp, chunk, reversed_positions, keep_pre_norm
-                    )
+                    maxima, indices, last = _maxima_and_first_arg_max(self.point_mlp, chunk, keep_pre_norm)
                 # (the count of a nonzero, not a scalar read-back, which tests/test_modeling_sync.py counts as a sync)
                 if maxima.isnan().view(-1).nonzero().numel() != 0:
                     # torch.max's arg-max, which carries NaN into the loss as the dense path does
@@ -267,16 +263,14 @@ def _point_features(point_mlp: nn.Sequential, x: Tensor, pre_norm: list[Tensor] 
 def _maxima_and_first_arg_max(
     point_mlp: nn.Sequential,
     points: Tensor,
-    reversed_positions: Tensor,
     keep_pre_norm: bool = False,
     arg_max: str = "blocks",
 ) -> tuple[Tensor, Tensor, list[Tensor]]:
     """points (B, N, C) -> each channel's maximum over the points (B, C') and its first arg-max (B, C'), before the
     last ReLU, and with `keep_pre_norm` a list: each layer's Linear output (B, N, C_l), the last one's included, then
-    the last LayerNorm's mean and 1 / std (B, N, 1) (else an empty list); `reversed_positions` (1, N, 1) float32
-    holds N - i at point i. `arg_max`: "blocks" (:func:`_first_max_by_blocks`, the eager search) or "equality"
-    (:func:`_first_equal_to_max`, the compiled search: compiled, torch.max's reduction does not always keep the first
-    of tied points)."""
+    the last LayerNorm's mean and 1 / std (B, N, 1) (else an empty list). `arg_max`: "blocks"
+    (:func:`_first_max_by_blocks`, the eager search) or "equality" (:func:`_first_equal_to_max`, the compiled search:
+    compiled, torch.max's reduction does not always keep the first of tied points)."""
     pre_norm: list[Tensor] = []
     layers = list(point_mlp)
     x = points
@@ -291,13 +285,16 @@ def _maxima_and_first_arg_max(
     if arg_max == "blocks":
         maxima, indices = _first_max_by_blocks(x)  # (B, C'), the first arg-max
     else:
-        maxima, indices = _first_equal_to_max(x, reversed_positions)
+        maxima, indices = _first_equal_to_max(x)
     return maxima, indices, [*pre_norm, z, mean, rstd] if keep_pre_norm else []
 
 
-def _first_equal_to_max(x: Tensor, reversed_positions: Tensor) -> tuple[Tensor, Tensor]:
+def _first_equal_to_max(x: Tensor) -> tuple[Tensor, Tensor]:
     """x (B, N, C') -> each channel's maximum (B, C') and the first point equal to it (B, C'), from `amax` and an
-    equality pass: torch.max's values and arg-max, NaN aside. `reversed_positions` (1, N, 1) holds N - i at point i."""
+    equality pass: torch.max's values and arg-max, NaN aside (the largest of the points' reversed positions N - i
+    where the value equals the maximum; exact in float32)."""
+    n = x.shape[1]
+    reversed_positions = torch.arange(n, 0, -1, dtype=torch.float32, device=x.device).view(1, n, 1)
     maxima = x.amax(dim=1)  # (B, C')
     at_max = x == maxima.unsqueeze(1)  # (B, N, C')
     return maxima, x.shape[1] - torch.where(at_max, reversed_positions, 0).amax(dim=1).long()
