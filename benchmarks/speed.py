@@ -11,12 +11,13 @@ parts:
    builds it) in the precision PocketDP3 chooses for the hardware (``--amp auto``: bf16 autocast where bf16 is
    native, else fp32; ``--amp true|false`` overrides), at batch 64 and 128, PocketDP3-tiny on synthetic normalised
    MetaWorld-shaped batches; also the new code with the dense backward (``pointnet_winners_backward=False``) and
-   with torch's looped AdamW (``optimizer_fused=False``), and on a CPU with the compiled winner search
-   (``pointnet_winner_search="compile"``, an option), with the winners' features recomputed with autograd instead of
-   backpropagated from the search's own activations (``reuse_search_activations=False``, the code before that), and
-   with malloc left as it is (``cpu_keep_freed_memory=False``, in a worker of its own), to show what each gives
-   alone. The new code's FLOPs are counted (torch's FLOP counter over one step) and set against the CPU's nominal
-   arithmetic peak in that precision.
+   with torch's looped AdamW (``optimizer_fused=False``), and on a CPU with the eager and the compiled winner
+   search (``pointnet_winner_search="eager"`` / ``"compile"``, options; in float32 the default there is the fused
+   C++ search), with the winners' features recomputed with autograd instead of backpropagated from the search's own
+   activations (``reuse_search_activations=False``, the code before that), and with malloc left as it is
+   (``cpu_keep_freed_memory=False``, in a worker of its own), to show what each gives alone. The new code's FLOPs
+   are counted (torch's FLOP counter over one step) and set against the CPU's nominal arithmetic peak in that
+   precision.
 2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
    and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages, each
    revision through its own depth -> points path; plus the new code with ``fps_search_height=4`` (the FPS search on
@@ -128,9 +129,10 @@ class TrainingImpl:
     """One implementation's training step on a synthetic batch: the optimizer as lerobot-train builds it (its AdamW
     preset on ``get_optim_params``). `dense` / `looped`: the new code with the dense backward / looped AdamW.
     `keep_freed_memory=False`: the new code with malloc left as it is (``cpu_keep_freed_memory=False``; a process-wide
-    setting, so such an implementation needs a worker of its own). `compiled_search`: the new code with
-    ``pointnet_winner_search="compile"`` (compiled in the warm-up steps). `recompute_winners`: the new code with the
-    winners' features recomputed with autograd (``PointCloudEncoder.reuse_search_activations = False``)."""
+    setting, so such an implementation needs a worker of its own). `winner_search`: the new code with that
+    ``pointnet_winner_search`` ("compile" is compiled in the warm-up steps, "fused" built in the first one if the
+    cache lacks it). `recompute_winners`: the new code with the winners' features recomputed with autograd
+    (``PointCloudEncoder.reuse_search_activations = False``)."""
 
     def __init__(
         self,
@@ -141,13 +143,13 @@ class TrainingImpl:
         dense: bool = False,
         looped: bool = False,
         keep_freed_memory: bool = True,
-        compiled_search: bool = False,
+        winner_search: str | None = None,
         recompute_winners: bool = False,
     ):
         self.device = torch.device(device)
         config = {} if keep_freed_memory else {"cpu_keep_freed_memory": False}
-        if compiled_search:
-            config["pointnet_winner_search"] = "compile"
+        if winner_search is not None:
+            config["pointnet_winner_search"] = winner_search
         self.policy, self.same_weights = build_policy("tiny", device, weights, **config)
         if dense:
             self.policy.model.obs_encoder.pointcloud.winners_backward = False
@@ -429,7 +431,8 @@ def bench_training(sides: Sides, batch_sizes, rounds: int, per_round: int, warmu
         impls["new, dense backward"] = sides.make(sides.new, "TrainingImpl", dense=True, **kw)
         impls["new, looped AdamW"] = sides.make(sides.new, "TrainingImpl", looped=True, **kw)
         if sides.device == "cpu":
-            impls["new, compiled winner search"] = sides.make(sides.new, "TrainingImpl", compiled_search=True, **kw)
+            impls["new, eager winner search"] = sides.make(sides.new, "TrainingImpl", winner_search="eager", **kw)
+            impls["new, compiled winner search"] = sides.make(sides.new, "TrainingImpl", winner_search="compile", **kw)
             impls["new, winners recomputed"] = sides.make(sides.new, "TrainingImpl", recompute_winners=True, **kw)
             impls["new, malloc left as it is"] = sides.make(
                 sides.plain(), "TrainingImpl", keep_freed_memory=False, **kw

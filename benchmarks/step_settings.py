@@ -40,10 +40,11 @@ DEFAULT = "default"
 SETTINGS: dict[str, dict] = {
     DEFAULT: {},
     "winners recomputed": {"recompute_winners": True},
-    "compiled winner search": {"compiled_search": True},
+    "eager winner search": {"winner_search": "eager"},
+    "compiled winner search": {"winner_search": "compile"},
     "dense backward": {"dense": True},
 }
-CPU_ONLY = ("winners recomputed", "compiled winner search")
+CPU_ONLY = ("winners recomputed", "eager winner search", "compiled winner search")
 
 
 def measure(

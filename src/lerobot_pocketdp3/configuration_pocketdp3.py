@@ -64,12 +64,17 @@ class PocketDP3Config(PreTrainedConfig):
             winners are found (finding them takes a `nonzero`) and, in float32, backpropagated from the
             activations the search computed (under autocast they are recomputed); on other devices, which that
             would stall with a device-to-host sync, one row per channel is recomputed (fixed shapes, no sync).
-        pointnet_winner_search: How the winners-only backward finds the winning points on a CPU: "eager" (default)
-            op by op; "compile" as a torch.compile program (Inductor) that fuses the per-point MLP's
+        pointnet_winner_search: How the winners-only backward finds the winning points on a CPU. "auto" (default):
+            "fused" in float32 without autocast where its C++ operator builds, else "eager" (with one warning when
+            the build fails). "fused": one C++ operator (`lerobot_pocketdp3.network.native`: built with the
+            machine's C++ compiler at the first training batch, once per machine and torch version, then cached)
+            in which torch's threads take whole clouds, each layer's Linear is a matrix product over one cloud, and
+            the bias, LayerNorm, ReLU and max reductions are one pass over its rows, in the cache; float32 without
+            autocast only. "eager": op by op. "compile": a torch.compile program (Inductor) that fuses the
             LayerNorms and ReLUs with the max reductions, compiled at the first training batch for each chunk
-            shape (seconds; a C++ compiler), then faster per step (docs/benchmarks.md). The same winners, hence the
-            same loss and gradients, except between points whose values differ by float rounding. Read only when
-            training on a CPU with `pointnet_winners_backward`.
+            shape. All find the same winners, hence the same loss and gradients, except between points whose values
+            differ by float rounding (docs/benchmarks.md compares their speed). Read only when training on a CPU
+            with `pointnet_winners_backward`.
         denoiser: "mixer" (the Diffusion Mixer, PocketDP3 itself), or one of the paper's ablation denoisers at the
             same parameter budget: "mlp" (Vanilla-MLP: channel MLPs with FiLM, no residuals, no temporal mixing)
             or "unet" (Vanilla-UNet: DP3's conditional 1-D U-Net with narrower channels). See
@@ -185,7 +190,7 @@ class PocketDP3Config(PreTrainedConfig):
     encoder_output_dim: int = 64
     state_mlp_dims: tuple[int, ...] = (64, 64)
     pointnet_winners_backward: bool = True
-    pointnet_winner_search: Literal["eager", "compile"] = "eager"
+    pointnet_winner_search: Literal["auto", "eager", "compile", "fused"] = "auto"
 
     # Denoiser: the Diffusion Mixer, or an ablation baseline.
     denoiser: Literal["mixer", "mlp", "unet"] = "mixer"
@@ -312,9 +317,10 @@ class PocketDP3Config(PreTrainedConfig):
                 f"`num_inference_steps` must be at most `num_train_timesteps`, got "
                 f"{self.num_inference_steps=}, {self.num_train_timesteps=}"
             )
-        if self.pointnet_winner_search not in ("eager", "compile"):
+        if self.pointnet_winner_search not in ("auto", "eager", "compile", "fused"):
             raise ValueError(
-                f"`pointnet_winner_search` must be 'eager' or 'compile', got {self.pointnet_winner_search=}"
+                "`pointnet_winner_search` must be 'auto', 'eager', 'compile' or 'fused', got "
+                f"{self.pointnet_winner_search=}"
             )
         if self.inference_backend not in ("eager", "compile"):
             raise ValueError(f"`inference_backend` must be 'eager' or 'compile', got {self.inference_backend=}")

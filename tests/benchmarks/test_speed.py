@@ -85,13 +85,22 @@ def test_no_grad_pass_gives_the_dense_max_pool(n_points, batch_size):
 
 
 @pytest.mark.parametrize("case", ["ties", "nan", "inf"])
-@pytest.mark.parametrize("dtype", [None, torch.bfloat16])
-@pytest.mark.parametrize("search", ["eager", pytest.param("compile", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "search,dtype",
+    [
+        ("eager", None),
+        ("eager", torch.bfloat16),
+        ("fused", None),  # float32 only
+        pytest.param("compile", None, marks=pytest.mark.slow),
+        pytest.param("compile", torch.bfloat16, marks=pytest.mark.slow),
+    ],
+)
 def test_winners_are_torch_max_arg_max_with_ties_nan_and_inf(case, dtype, search):
-    """The CPU winner search, eager (amax per block of points, torch.max over the blocks) or compiled (amax and the
-    first point equal to it), picks torch.max's arg-max point for every positive channel, each winner once and in
-    order, also with exactly tied points (duplicated points, the first kept), a NaN feature (taken by torch.max's
-    arg-max, as the dense path) and an inf one (equal to its maximum)."""
+    """The CPU winner search, eager (amax per block of points, torch.max over the blocks), fused (the C++ operator:
+    a running maximum per channel over each cloud's points) or compiled (amax and the first point equal to it),
+    picks torch.max's arg-max point for every positive channel, each winner once and in order, also with exactly
+    tied points (duplicated points, the first kept), a NaN feature (taken by torch.max's arg-max, as the dense path)
+    and an inf one (equal to its maximum)."""
     enc = _policy(n_points=512, pointnet_winner_search=search).model.obs_encoder.pointcloud
     enc.CPU_CHUNK_POINTS = 1024  # two clouds per chunk: the chunks' offsets are part of the check
     config = make_config(n_points=512)
@@ -182,12 +191,12 @@ def test_training_step_matches_today(n_points, batch_size, chunk_points, precisi
     assert gap > 1e-2, gap  # today's bf16 gradients are themselves this far from fp32
 
 
-@pytest.mark.slow
-def test_compiled_winner_search_gives_todays_training_step_and_reads_the_weights():
-    """`pointnet_winner_search="compile"`: today's loss and gradients; after an in-place change of the weights (as
-    an optimizer step makes) the compiled search finds the eager search's new winners, not the old ones."""
+@pytest.mark.parametrize("search", ["fused", pytest.param("compile", marks=pytest.mark.slow)])
+def test_fused_and_compiled_winner_search_give_todays_training_step_and_read_the_weights(search):
+    """`pointnet_winner_search="fused"` or "compile": today's loss and gradients; after an in-place change of the
+    weights (as an optimizer step makes) the search finds the eager search's new winners, not the old ones."""
     case = "train/512_8"
-    new = _policy(n_points=512, pointnet_winner_search="compile")
+    new = _policy(n_points=512, pointnet_winner_search=search)
     loss, grads = loss_and_grads(new, _saved_batch(case), None)
     np.testing.assert_allclose(loss.item(), SAVED[f"{case}/fp32/loss"], rtol=1e-6, atol=0)
     _assert_grads_match(grads, _saved_grads(case, "fp32"))
@@ -287,13 +296,19 @@ def test_winner_pool_backward_keeps_float32_accuracy_far_from_zero():
 
 
 @pytest.mark.parametrize("reuse", [True, False])
-@pytest.mark.parametrize("search", ["eager", pytest.param("compile", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("search", ["auto", "eager", pytest.param("compile", marks=pytest.mark.slow)])
 def test_backward_from_the_search_activations_is_todays_step(monkeypatch, reuse, search):
     """On a CPU in fp32 the winners' backward runs from the search's own activations (`_WinnerPool`, once per
     step) or, with `reuse_search_activations` off, from a recomputation: today's loss and gradients either way. Under
-    bf16 autocast the winners are always recomputed."""
+    bf16 autocast the winners are always recomputed. "auto" (the default) is the fused search in fp32 and the eager
+    one under autocast."""
     case = "train/512_8"
     new = _policy(n_points=512, pointnet_winner_search=search)
+    if search == "auto":
+        enc, points = new.model.obs_encoder.pointcloud, _saved_batch(case)["observation.pointcloud"]
+        assert enc._search_kind(points) == "fused"
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert enc._search_kind(points) == "eager"
     monkeypatch.setattr(new.model.obs_encoder.pointcloud, "reuse_search_activations", reuse)
     calls = []
     real_apply = _WinnerPool.apply

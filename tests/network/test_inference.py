@@ -107,9 +107,15 @@ def test_changed_weights_are_seen_by_the_compiled_program(policies):
     compiled.load_state_dict(eager.state_dict())
 
 
-@pytest.mark.parametrize("setting", ["inference_backend", "pointnet_winner_search"])
-def test_unknown_backend_is_one_error(setting):
-    with pytest.raises(ValueError, match=f"`{setting}` must be 'eager' or 'compile', got self.{setting}='onnx'"):
+@pytest.mark.parametrize(
+    "setting,choices",
+    [
+        ("inference_backend", "'eager' or 'compile'"),
+        ("pointnet_winner_search", "'auto', 'eager', 'compile' or 'fused'"),
+    ],
+)
+def test_unknown_backend_is_one_error(setting, choices):
+    with pytest.raises(ValueError, match=f"`{setting}` must be {choices}, got self.{setting}='onnx'"):
         make_config(**{setting: "onnx"})
 
 

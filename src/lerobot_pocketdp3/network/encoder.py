@@ -13,6 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from ..configuration_pocketdp3 import PocketDP3Config
+from . import native
 from .compiled import call_compiled, compile_static
 
 
@@ -169,6 +170,8 @@ class PointCloudEncoder(nn.Module):
         so the test is exact). A chunk with NaN features takes `torch.max`'s arg-max over all its points, so that
         they reach the loss as in the dense path.
         """
+        if self._search_kind(points) == "fused":
+            return self._winners_fused(points, keep_pre_norm, bucket)
         b, n = points.shape[:2]
         clouds_per_chunk = max(1, self.CPU_CHUNK_POINTS // n)
         positive, winners, slots, maxima_per_chunk, normalized_per_chunk = [], [], [], [], []
@@ -232,6 +235,31 @@ class PointCloudEncoder(nn.Module):
             torch.cat(normalized_per_chunk) if keep_pre_norm else torch.empty(0, dtype=points.dtype),
             kept_rstd[: found + pad],
         )
+
+    def _search_kind(self, points: Tensor) -> str:
+        """The winner search that runs for `points` on a CPU: "fused", "compile" or "eager" (`winner_search` with
+        "auto" resolved: "fused" in float32 without autocast where the C++ operator builds, else "eager")."""
+        if self.winner_search == "auto":
+            return "fused" if self._float32_without_autocast(points) and native.winner_search_available() else "eager"
+        if self.winner_search == "fused" and not self._float32_without_autocast(points):
+            raise ValueError(
+                "pointnet_winner_search='fused' runs the search in float32 without autocast, got points of "
+                f"{points.dtype} with autocast {'on' if torch.is_autocast_enabled('cpu') else 'off'}; use "
+                "--policy.pointnet_winner_search=auto or eager"
+            )
+        return self.winner_search
+
+    def _winners_fused(self, points: Tensor, keep_pre_norm: bool, bucket: int) -> Winners:
+        """:meth:`_winners_no_grad` as one call of the C++ operator (:mod:`.native`), the threads taking whole
+        clouds."""
+        layers = list(self.point_mlp)
+        params = [p.detach() for p in self.point_mlp.parameters()]  # per layer: Linear weight, bias; norm weight, bias
+        eps = [layers[i + 1].eps for i in range(0, len(layers), 3)]
+        op = native.winner_search_op_for("pointnet_winner_search")
+        positive, winners, slots, maxima, normalized, rstd, *pre_norm = op(points, params, eps, keep_pre_norm, bucket)
+        if not keep_pre_norm:
+            normalized = torch.empty(0, dtype=points.dtype)
+        return Winners(positive, winners, slots, maxima, pre_norm, normalized, rstd)
 
     def _pool_per_channel_winners(self, points: Tensor, indices: Tensor) -> Tensor:
         """The winners' recomputation without a host sync (the GPU path): one row per channel, (B, C') rows.
