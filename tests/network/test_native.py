@@ -100,8 +100,11 @@ def test_auto_is_fused_in_float32_and_eager_otherwise():
 
 def test_a_failed_build_leaves_nothing_behind(tmp_path, monkeypatch):
     """A compiler that fails: one NativeBuildError with its exit status, and no library or temporary file in the
-    cache (the lock file aside). No compiler at all: one error that says so."""
+    cache (the lock file aside; a killed build's temporary file is removed too). No compiler at all: one error that
+    says so."""
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    (tmp_path / "lerobot_pocketdp3").mkdir()
+    (tmp_path / "lerobot_pocketdp3" / "killed.so.tmp").write_bytes(b"half")  # what a killed build leaves
     with pytest.raises(native.NativeBuildError, match="failed to build winner_search.cpp"):
         native.build("false")  # /usr/bin/false: exits 1
     assert sorted(p.name for p in (tmp_path / "lerobot_pocketdp3").iterdir()) == [".lock"]

@@ -107,6 +107,8 @@ def build(cxx: str | None = None) -> Path:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.exists():
             return path
+        for stale in path.parent.glob("*.so.tmp"):  # left by a build that was killed (none runs: the lock is ours)
+            stale.unlink(missing_ok=True)
         logger.info("Building PocketDP3's C++ winner search (once per machine and torch version) into %s", path)
         start = time.perf_counter()
         fd, tmp = tempfile.mkstemp(suffix=".so.tmp", dir=path.parent)
