@@ -118,6 +118,9 @@ def build(cxx: str | None = None) -> Path:
             if result.returncode != 0:
                 tail = "\n".join(result.stderr.strip().splitlines()[-15:])
                 raise NativeBuildError(f"{cxx} failed to build {SOURCE.name} (exit {result.returncode}):\n{tail}")
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o755 & ~umask)  # mkstemp's file is private; the library is read like any other
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):
