@@ -223,12 +223,14 @@ def test_fused_and_compiled_winner_search_give_todays_training_step_and_read_the
     assert moved  # the new weights moved the winners
 
 
-def _winner_pool(enc: PointCloudEncoder, points: torch.Tensor, bucket: int = 1) -> torch.Tensor:
-    """The encoder's max-pool through `_WinnerPool`, from its own search: (B, N, C) -> (B, C')."""
+def _winner_pool(enc: PointCloudEncoder, points: torch.Tensor, bucket: int = 1, fused: bool = False) -> torch.Tensor:
+    """The encoder's max-pool through `_WinnerPool`, from its own search: (B, N, C) -> (B, C'); `fused`: its
+    backward through the C++ operator (float32)."""
     found = enc._winners_no_grad(points, keep_pre_norm=True, bucket=bucket)
     assert found.winners.numel() % bucket == 0
     return _WinnerPool.apply(
         enc.point_mlp,
+        fused,
         found.maxima,
         found.slots,
         found.positive,
@@ -269,10 +271,12 @@ def test_winner_pool_backward_is_the_dense_paths(hidden_dims):
         assert (hidden == 0).any() and (hidden > 0).any()  # the ReLU's backward is exercised both ways
 
 
-def test_winner_pool_backward_keeps_float32_accuracy_far_from_zero():
+@pytest.mark.parametrize("fused", [False, True])
+def test_winner_pool_backward_keeps_float32_accuracy_far_from_zero(fused):
     """In float32, with the last LayerNorm's inputs far from zero (row means 1000 times a row's typical spread), the
-    gradients through `_WinnerPool` are as close to float64's as autograd's dense float32 path is (twice its error at
-    most, plus 1e-6 of the norm): the last layer's backward does not lose digits to the row means it never forms."""
+    gradients through `_WinnerPool` (eager, or through the C++ operator) are as close to float64's as autograd's dense
+    float32 path is (twice its error at most, plus 1e-6 of the norm): the last layer's backward does not lose digits
+    to the row means it never forms."""
     torch.manual_seed(0)
     enc = PointCloudEncoder(3, (16, 32, 24), 8)
     for p in enc.parameters():
@@ -284,7 +288,7 @@ def test_winner_pool_backward_keeps_float32_accuracy_far_from_zero():
         enc.point_mlp[-3].bias.add_(1000.0 * linear_outputs[-1].std(-1).median())
     upstream = torch.randn(5, 24)
     params = list(enc.point_mlp.parameters())
-    got = torch.autograd.grad(_winner_pool(enc, points), params, upstream)
+    got = torch.autograd.grad(_winner_pool(enc, points, fused=fused), params, upstream)
     dense32 = torch.autograd.grad(torch.max(enc.point_mlp(points), dim=1).values, params, upstream)
     enc64 = copy.deepcopy(enc).double()
     exact = torch.autograd.grad(

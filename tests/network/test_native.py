@@ -154,3 +154,40 @@ def test_without_a_compiler_fused_by_name_is_one_error(unbuildable):
     policy = PocketDP3Policy(make_config(n_points=32, pointnet_winner_search="fused")).train()
     with pytest.raises(RuntimeError, match="'fused' could not build its C\\+\\+ operator.*=eager"):
         policy.forward(make_batch(policy.config, batch_size=2))
+
+
+@pytest.mark.parametrize("hidden_dims", [(24,), (16, 24), (16, 32, 24)])
+@pytest.mark.parametrize("tile_rows", [256, 7])
+def test_fused_backward_is_the_eager_backward(hidden_dims, tile_rows, monkeypatch):
+    """The winners' backward through the C++ operator gives the eager backward's gradients (float32, to 1e-5): one
+    layer (no input gradient), two and three; tiles of 256 rows (one here) and of 7 (many, the last one short, their
+    sums added up over threads); channels with no winner."""
+    from lerobot_pocketdp3.network import encoder as encoder_module
+
+    monkeypatch.setattr(encoder_module, "FUSED_BACKWARD_TILE_ROWS", tile_rows)
+    enc = _encoder(hidden_dims, "fused")
+    with torch.no_grad():
+        enc.point_mlp[-2].bias[:3] = -10.0  # three channels negative at every point: no winner, no gradient
+    points = torch.randn(6, 40, 3)
+    found = enc._winners_no_grad(points, keep_pre_norm=True, bucket=16)
+    assert not found.positive[:, :3].any() and found.positive[:, 3:].any()
+    winner_points = points.reshape(-1, 3)[found.winners]
+    params = list(enc.point_mlp.parameters())
+    upstream = torch.randn(found.maxima.shape)
+    grads = {}
+    for fused in (False, True):
+        pooled = encoder_module._WinnerPool.apply(
+            enc.point_mlp,
+            fused,
+            found.maxima,
+            found.slots,
+            found.positive,
+            found.last_normalized,
+            found.last_rstd,
+            winner_points,
+            *found.pre_norm,
+            *params,
+        )
+        grads[fused] = torch.autograd.grad(pooled, params, upstream)
+    for (name, _), got, want in zip(enc.point_mlp.named_parameters(), grads[True], grads[False], strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * float(want.norm()), msg=name)

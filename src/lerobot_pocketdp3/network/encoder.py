@@ -64,7 +64,7 @@ class PointCloudEncoder(nn.Module):
         hidden_dims: tuple[int, ...],
         out_dim: int,
         winners_backward: bool = True,
-        winner_search: str = "eager",
+        winner_search: str = "auto",
     ):
         super().__init__()
         layers: list[nn.Module] = []
@@ -133,6 +133,7 @@ class PointCloudEncoder(nn.Module):
         if reuse:
             return _WinnerPool.apply(
                 self.point_mlp,
+                self._search_kind(points) == "fused",
                 found.maxima,
                 found.slots,
                 found.positive,
@@ -347,24 +348,29 @@ def _first_max_by_blocks(x: Tensor, block: int = 16) -> tuple[Tensor, Tensor]:
 class _WinnerPool(torch.autograd.Function):
     """The max-pooled features (B, C') through the winning points, backpropagated from the search's activations.
 
-    ``apply(point_mlp, maxima, slots, positive, last_normalized, last_rstd, points, z_1, ..., z_{L-1},
-    *point_mlp.parameters())``: the search's :class:`Winners` (maxima, slots, positive (B, C'); the last LayerNorm's
-    normalized input at the arg-max entries (B, C') and its 1 / std at the winners (K,)), the winning points (K, C)
-    and the Linear output z_l (K, C_l) at them of every layer but the last, as the search computed them (float32, no
-    autocast).
+    ``apply(point_mlp, fused, maxima, slots, positive, last_normalized, last_rstd, points, z_1, ..., z_{L-1},
+    *point_mlp.parameters())``: `fused`, whether the backward runs in the C++ operator (:func:`_fused_backward`, the
+    fused search's companion) or op by op; the search's :class:`Winners` (maxima, slots, positive (B, C'); the last
+    LayerNorm's normalized input at the arg-max entries (B, C') and its 1 / std at the winners (K,)), the winning
+    points (K, C) and the Linear output z_l (K, C_l) at them of every layer but the last, as the search computed them
+    (float32, no autocast).
 
     Forward: the pooled features after the last ReLU, `maxima` where `positive` (else 0): the dense path's values.
     Backward: the gradient of channel j of cloud b lands on the last layer's output at row `slots[b, j]`, channel j
     (a few channels per row), and the last layer's backward works from those entries (:func:`_last_layer_backward`);
     the earlier layers go through autograd's own LayerNorm backward with their LayerNorm and ReLU recomputed from z_l
     (elementwise), and each of their Linears gets its weight and bias gradients from the kept inputs. The gradients
-    are those of the dense path up to float rounding; the points get none.
+    are those of the dense path up to float rounding; the points get none. Fused, the same arithmetic runs over tiles
+    of winner rows in one C++ call.
     """
 
     @staticmethod
-    def forward(ctx, point_mlp: nn.Sequential, maxima: Tensor, slots: Tensor, positive: Tensor, *tensors: Tensor):
+    def forward(
+        ctx, point_mlp: nn.Sequential, fused: bool, maxima: Tensor, slots: Tensor, positive: Tensor, *tensors: Tensor
+    ):
         n_layers = len(point_mlp) // 3
         ctx.n_layers = n_layers
+        ctx.fused = fused
         ctx.eps = [point_mlp[3 * i + 1].eps for i in range(n_layers)]
         ctx.save_for_backward(slots, positive, *tensors)
         return torch.where(positive, maxima, 0)
@@ -383,6 +389,11 @@ class _WinnerPool(torch.autograd.Function):
             normed, mean, rstd = torch.native_layer_norm(pre_norm[i], (weight.numel(),), weight, bias, ctx.eps[i])
             inputs.append(normed.relu_())
             stats.append((mean, rstd))
+        if ctx.fused:
+            grads = _fused_backward(
+                grad * positive, slots, last_normalized, last_rstd, points, pre_norm, params, ctx.eps
+            )
+            return None, None, None, None, None, None, None, None, *([None] * last), *grads
         grads: list[Tensor | None] = [None] * len(params)
         dh, *grads[4 * last : 4 * last + 4] = _last_layer_backward(
             grad * positive,
@@ -406,7 +417,66 @@ class _WinnerPool(torch.autograd.Function):
             grads[4 * i + 1] = dz.sum(0)
             if i > 0:
                 dh = dz @ params[4 * i]  # (K, C_{l-1})
-        return None, None, None, None, None, None, None, *([None] * last), *grads
+        return None, None, None, None, None, None, None, None, *([None] * last), *grads
+
+
+def _fused_backward(
+    pooled_grad: Tensor,
+    slots: Tensor,
+    normalized: Tensor,
+    rstd: Tensor,
+    points: Tensor,
+    pre_norm: list[Tensor],
+    params: list[Tensor],
+    eps: list[float],
+) -> list[Tensor]:
+    """:class:`_WinnerPool`'s backward with the C++ operator (:mod:`.native`) doing the work over the K winner rows:
+    the same gradients as the eager backward (:func:`_last_layer_backward` and the layers before it) to float
+    rounding. The per-entry and per-channel terms are computed here (a few (B, C) and (K,) tensors); the operator goes
+    through tiles of rows (the earlier layers' LayerNorm and ReLU recomputed, P = h^T A, S^T h, then every earlier
+    layer's backward) and sums the weight gradients over them. Returns every parameter's gradient, in order."""
+    last = len(params) // 4 - 1
+    weight, bias, norm_weight = params[4 * last], params[4 * last + 1], params[4 * last + 2]
+    k, (b, c) = points.shape[0], slots.shape
+    width = weight.shape[1]
+    d_norm_bias, d_norm_weight = pooled_grad.sum(0), (pooled_grad * normalized).sum(0)
+    g = pooled_grad * norm_weight  # (B, C)
+    rows = slots.reshape(-1)
+    row_sums = torch.zeros(2, k, dtype=points.dtype)
+    row_sums[0].index_add_(0, rows, g.reshape(-1))
+    row_sums[1].index_add_(0, rows, (g * normalized).reshape(-1))
+    offset = rstd * row_sums[0] / -c  # a (K,)
+    scale = rstd * rstd * row_sums[1] / -c  # c (K,)
+    entries = g * rstd[slots]  # S at the entries (B, C)
+    weight = weight.detach()
+    centered = torch.cat(
+        [weight - weight.mean(0), (bias - bias.mean()).unsqueeze(1), torch.ones_like(bias)[:, None]], 1
+    )  # [W~ b~ 1] (C, H + 2)
+    order = torch.argsort(rows, stable=True)
+    starts = torch.zeros(k + 1, dtype=torch.long)
+    torch.cumsum(torch.bincount(rows, minlength=k), 0, out=starts[1:])
+    op = native.winner_backward_op()
+    p, sparse_w, *earlier = op(
+        points,
+        pre_norm,
+        [t.detach() for t in params],
+        eps,
+        scale,
+        offset,
+        rows[order],
+        torch.arange(c).repeat(b)[order],
+        entries.reshape(-1)[order],
+        starts,
+        centered.t() @ weight,
+        FUSED_BACKWARD_TILE_ROWS,
+    )
+    d_weight = sparse_w.addmm_(centered, p.t())
+    d_bias = entries.sum(0) + centered @ torch.cat([p[:, width], torch.stack([scale.sum(), offset.sum()])])
+    return [*earlier, d_weight, d_bias, d_norm_weight, d_norm_bias]
+
+
+FUSED_BACKWARD_TILE_ROWS = 256
+"""Winner rows per tile of the fused backward: a tile's activations and gradients stay in a core's cache."""
 
 
 def _last_layer_backward(

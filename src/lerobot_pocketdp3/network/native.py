@@ -151,6 +151,12 @@ def _load_winner_search() -> Callable | NativeBuildError:
     return torch.ops.lerobot_pocketdp3.pointnet_winner_search
 
 
+def winner_backward_op() -> Callable:
+    """``torch.ops.lerobot_pocketdp3.pointnet_winner_backward``, from the library of :func:`winner_search_op`."""
+    winner_search_op()
+    return torch.ops.lerobot_pocketdp3.pointnet_winner_backward
+
+
 def winner_search_op_for(setting: str) -> Callable:
     """:func:`winner_search_op`, with a failure as one RuntimeError that names `--policy.<setting>=eager`."""
     try:

@@ -21,6 +21,7 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <mutex>
 #include <vector>
 
 namespace {
@@ -229,6 +230,208 @@ std::vector<at::Tensor> pointnet_winner_search(const at::Tensor& points, at::Ten
   return outputs;
 }
 
+
+// The backward of the winners' per-point MLP from the search's activations (_WinnerPool.backward's float32 CPU work),
+// over tiles of winner rows: per tile, the earlier layers' LayerNorm and ReLU are recomputed from their kept Linear
+// outputs, the last layer's gradient goes through its Gram form, and each earlier layer's gradient through its ReLU,
+// LayerNorm and Linear, all in the thread's cache; the weight gradients are sums over tiles, kept per thread and
+// added up at the end.
+//
+// points (K, C_0) the winning points; pre_norm: each earlier layer's Linear output at them (K, C_l); params as for
+// the search; scale, offset (K,): the last LayerNorm's per-row terms c and a (so that A = [c * h, c, a]);
+// entry_rows, entry_channels, entry_values (E,): the last layer's sparse gradient entries S, sorted by row;
+// row_starts (K + 1,): where each row's entries begin; q (H + 2, H) = [W~ b~ 1]^T W. Returns P = h^T A (H, H + 2),
+// the sparse part of the last weight's gradient S^T h (C, H), then per earlier layer the gradients of its Linear
+// weight, Linear bias, LayerNorm weight, LayerNorm bias.
+std::vector<at::Tensor> pointnet_winner_backward(const at::Tensor& points, at::TensorList pre_norm,
+                                                 at::TensorList params, at::ArrayRef<double> eps,
+                                                 const at::Tensor& scale, const at::Tensor& offset,
+                                                 const at::Tensor& entry_rows, const at::Tensor& entry_channels,
+                                                 const at::Tensor& entry_values, const at::Tensor& row_starts,
+                                                 const at::Tensor& q, int64_t tile_rows) {
+  const int64_t n_layers = static_cast<int64_t>(params.size()) / 4;
+  TORCH_CHECK(n_layers >= 1 && static_cast<int64_t>(pre_norm.size()) == n_layers - 1 &&
+                  static_cast<int64_t>(eps.size()) == n_layers,
+              "pointnet_winner_backward takes one kept output per layer but the last, got ", pre_norm.size(),
+              " for ", n_layers, " layers");
+  const int64_t rows = points.size(0);
+  const int64_t width = params[4 * (n_layers - 1)].size(0);                                  // C
+  const int64_t hidden = n_layers > 1 ? params[4 * (n_layers - 2)].size(0) : points.size(1);  // H
+  const auto options = points.options();
+  for (const auto* t : {&points, &scale, &offset, &entry_values, &q}) {
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->is_contiguous(), "pointnet_winner_backward takes contiguous "
+                "float32 tensors, got ", t->scalar_type());
+  }
+  for (const auto& z : pre_norm) TORCH_CHECK(z.scalar_type() == at::kFloat && z.is_contiguous() && z.size(0) == rows);
+  std::vector<int64_t> widths;
+  for (int64_t l = 0; l < n_layers; ++l) widths.push_back(params[4 * l].size(0));
+  const int64_t tile = std::max<int64_t>(1, tile_rows);
+  const int64_t n_tiles = (rows + tile - 1) / tile;
+
+  // The sums over tiles, one set per thread's range of tiles, added up at the end.
+  std::vector<std::pair<int64_t, std::vector<at::Tensor>>> partials;  // (first tile, sums)
+  std::mutex partials_lock;
+  const float* sp = scale.data_ptr<float>();
+  const float* op = offset.data_ptr<float>();
+  const int64_t* erow = entry_rows.data_ptr<int64_t>();
+  const int64_t* echan = entry_channels.data_ptr<int64_t>();
+  const float* eval = entry_values.data_ptr<float>();
+  const int64_t* starts = row_starts.data_ptr<int64_t>();
+  const at::Tensor last_weight = params[4 * (n_layers - 1)];
+  const float* wl = last_weight.data_ptr<float>();
+
+  at::parallel_for(0, n_tiles, 1, [&](int64_t begin, int64_t end) {
+    at::Tensor p_sum = at::zeros({hidden, hidden + 2}, options);
+    at::Tensor sparse_sum = at::zeros({width, hidden}, options);
+    std::vector<at::Tensor> sums;  // per earlier layer: d weight, d bias, d norm weight, d norm bias
+    for (int64_t l = 0; l + 1 < n_layers; ++l) {
+      sums.push_back(at::zeros_like(params[4 * l]));
+      for (int64_t k = 1; k < 4; ++k) sums.push_back(at::zeros({widths[l]}, options));
+    }
+    std::vector<at::Tensor> xhat, h;  // per earlier layer, for the tile: normalized input, ReLU output
+    std::vector<std::vector<float>> rstd(n_layers);
+    for (int64_t l = 0; l + 1 < n_layers; ++l) {
+      xhat.push_back(at::empty({tile, widths[l]}, options));
+      h.push_back(at::empty({tile, widths[l]}, options));
+      rstd[l].resize(tile);
+    }
+    int64_t max_width = hidden;
+    for (auto w : widths) max_width = std::max(max_width, w);
+    at::Tensor aug = at::empty({tile, hidden + 2}, options);
+    at::Tensor dh = at::empty({tile, max_width}, options);
+    at::Tensor dz = at::empty({tile, max_width}, options);
+    for (int64_t t = begin; t < end; ++t) {
+      const int64_t r0 = t * tile, n = std::min(tile, rows - r0);
+      // The earlier layers' LayerNorm and ReLU, recomputed from their kept Linear outputs.
+      for (int64_t l = 0; l + 1 < n_layers; ++l) {
+        const int64_t w = widths[l];
+        const float* g = params[4 * l + 2].data_ptr<float>();
+        const float* be = params[4 * l + 3].data_ptr<float>();
+        const float e = static_cast<float>(eps[l]);
+        const float* zp = pre_norm[l].data_ptr<float>() + r0 * w;
+        float* xp = xhat[l].data_ptr<float>();
+        float* hp = h[l].data_ptr<float>();
+        for (int64_t i = 0; i < n; ++i) {
+          const float* row = zp + i * w;
+          float sum = 0.f;
+#pragma omp simd reduction(+ : sum)
+          for (int64_t c = 0; c < w; ++c) sum += row[c];
+          const float mean = sum / static_cast<float>(w);
+          float squares = 0.f;
+#pragma omp simd reduction(+ : squares)
+          for (int64_t c = 0; c < w; ++c) {
+            const float d = row[c] - mean;
+            squares += d * d;
+          }
+          const float r = 1.f / std::sqrt(squares / static_cast<float>(w) + e);
+          rstd[l][i] = r;
+#pragma omp simd
+          for (int64_t c = 0; c < w; ++c) {
+            const float x = (row[c] - mean) * r;
+            const float y = x * g[c] + be[c];
+            xp[i * w + c] = x;
+            hp[i * w + c] = y < 0.f ? 0.f : y;
+          }
+        }
+      }
+      const at::Tensor input_last = n_layers > 1 ? h[n_layers - 2].narrow(0, 0, n) : points.narrow(0, r0, n);
+      const float* hl = input_last.data_ptr<float>();
+      // The last layer: A = [c * h, c, a], P += h^T A, S^T h and S W from the tile's entries.
+      float* ap = aug.data_ptr<float>();
+      for (int64_t i = 0; i < n; ++i) {
+        const float c = sp[r0 + i];
+#pragma omp simd
+        for (int64_t j = 0; j < hidden; ++j) ap[i * (hidden + 2) + j] = c * hl[i * hidden + j];
+        ap[i * (hidden + 2) + hidden] = c;
+        ap[i * (hidden + 2) + hidden + 1] = op[r0 + i];
+      }
+      const at::Tensor aug_tile = aug.narrow(0, 0, n);
+      p_sum.addmm_(input_last.t(), aug_tile);
+      float* sparse = sparse_sum.data_ptr<float>();
+      for (int64_t e = starts[r0]; e < starts[r0 + n]; ++e) {
+        const float v = eval[e];
+        const float* hrow = hl + (erow[e] - r0) * hidden;
+        float* out = sparse + echan[e] * hidden;
+#pragma omp simd
+        for (int64_t j = 0; j < hidden; ++j) out[j] += v * hrow[j];
+      }
+      if (n_layers == 1) continue;
+      at::Tensor grad = dh.view({-1}).narrow(0, 0, n * hidden).view({n, hidden});
+      at::mm_out(grad, aug_tile, q);
+      float* gp = grad.data_ptr<float>();
+      for (int64_t e = starts[r0]; e < starts[r0 + n]; ++e) {
+        const float v = eval[e];
+        const float* wrow = wl + echan[e] * hidden;
+        float* out = gp + (erow[e] - r0) * hidden;
+#pragma omp simd
+        for (int64_t j = 0; j < hidden; ++j) out[j] += v * wrow[j];
+      }
+      // The earlier layers, last to first: ReLU, LayerNorm, Linear.
+      for (int64_t l = n_layers - 2; l >= 0; --l) {
+        const int64_t w = widths[l];
+        const float* g = params[4 * l + 2].data_ptr<float>();
+        const float* xp = xhat[l].data_ptr<float>();
+        const float* hp = h[l].data_ptr<float>();
+        float* dzp = dz.data_ptr<float>();
+        float* dg = sums[4 * l + 2].data_ptr<float>();
+        float* dbe = sums[4 * l + 3].data_ptr<float>();
+        for (int64_t i = 0; i < n; ++i) {
+          const float* x = xp + i * w;
+          const float* hv = hp + i * w;
+          float* dy = gp + i * w;  // the gradient at the ReLU's output, then (in place) at its input
+          float s1 = 0.f, s2 = 0.f;
+#pragma omp simd reduction(+ : s1, s2)
+          for (int64_t c = 0; c < w; ++c) {
+            const float d = hv[c] > 0.f ? dy[c] : 0.f;
+            dy[c] = d;
+            const float gx = d * g[c];
+            s1 += gx;
+            s2 += gx * x[c];
+          }
+          const float r = rstd[l][i], m1 = s1 / static_cast<float>(w), m2 = s2 / static_cast<float>(w);
+          float* out = dzp + i * w;
+#pragma omp simd
+          for (int64_t c = 0; c < w; ++c) {
+            out[c] = r * (dy[c] * g[c] - m1 - x[c] * m2);
+            dg[c] += dy[c] * x[c];
+            dbe[c] += dy[c];
+          }
+        }
+        const at::Tensor dz_tile = dz.view({-1}).narrow(0, 0, n * w).view({n, w});
+        const at::Tensor input = l > 0 ? h[l - 1].narrow(0, 0, n) : points.narrow(0, r0, n);
+        sums[4 * l].addmm_(dz_tile.t(), input);
+        sums[4 * l + 1].add_(dz_tile.sum(0));
+        if (l > 0) {
+          grad = dh.view({-1}).narrow(0, 0, n * widths[l - 1]).view({n, widths[l - 1]});
+          at::mm_out(grad, dz_tile, params[4 * l]);
+          gp = grad.data_ptr<float>();
+        }
+      }
+    }
+    std::vector<at::Tensor> mine = {p_sum, sparse_sum};
+    for (auto& t : sums) mine.push_back(t);
+    std::lock_guard<std::mutex> guard(partials_lock);
+    partials.emplace_back(begin, std::move(mine));
+  });
+  std::sort(partials.begin(), partials.end(), [](const auto& a, const auto& b) { return a.first < b.first; });
+  std::vector<at::Tensor> total;  // added in the tiles' order: the same sums for the same thread count
+  for (auto& [first, part] : partials) {
+    if (total.empty()) {
+      total = part;
+    } else {
+      for (size_t i = 0; i < part.size(); ++i) total[i].add_(part[i]);
+    }
+  }
+  if (total.empty()) {  // no rows
+    total = {at::zeros({hidden, hidden + 2}, options), at::zeros({width, hidden}, options)};
+    for (int64_t l = 0; l + 1 < n_layers; ++l) {
+      total.push_back(at::zeros_like(params[4 * l]));
+      for (int64_t k = 1; k < 4; ++k) total.push_back(at::zeros({widths[l]}, options));
+    }
+  }
+  return total;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(lerobot_pocketdp3, m) {
@@ -236,4 +439,9 @@ TORCH_LIBRARY(lerobot_pocketdp3, m) {
       "pointnet_winner_search(Tensor points, Tensor[] params, float[] eps, bool keep_pre_norm, int bucket) "
       "-> Tensor[]",
       &pointnet_winner_search);
+  m.def(
+      "pointnet_winner_backward(Tensor points, Tensor[] pre_norm, Tensor[] params, float[] eps, Tensor scale, "
+      "Tensor offset, Tensor entry_rows, Tensor entry_channels, Tensor entry_values, Tensor row_starts, Tensor q, "
+      "int tile_rows) -> Tensor[]",
+      &pointnet_winner_backward);
 }
