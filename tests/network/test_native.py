@@ -157,10 +157,10 @@ def test_without_a_compiler_fused_by_name_is_one_error(unbuildable):
 
 
 @pytest.mark.parametrize("hidden_dims", [(24,), (16, 24), (16, 32, 24)])
-@pytest.mark.parametrize("tile_rows", [256, 7])
+@pytest.mark.parametrize("tile_rows", [512, 7])
 def test_fused_backward_is_the_eager_backward(hidden_dims, tile_rows, monkeypatch):
     """The winners' backward through the C++ operator gives the eager backward's gradients (float32, to 1e-5): one
-    layer (no input gradient), two and three; tiles of 256 rows (one here) and of 7 (many, the last one short, their
+    layer (no input gradient), two and three; tiles of 512 rows (one here) and of 7 (many, the last one short, their
     sums added up over threads); channels with no winner."""
     from lerobot_pocketdp3.network import encoder as encoder_module
 

@@ -382,6 +382,11 @@ class _WinnerPool(torch.autograd.Function):
         n_layers = ctx.n_layers
         last = n_layers - 1
         pre_norm, params = saved[:last], saved[last:]
+        if ctx.fused:
+            grads = _fused_backward(
+                grad * positive, slots, last_normalized, last_rstd, points, pre_norm, params, ctx.eps
+            )
+            return None, None, None, None, None, None, None, None, *([None] * last), *grads
         # Each layer's input: the points, then the ReLU of the previous LayerNorm (recomputed from its z).
         inputs, stats = [points], []
         for i in range(last):
@@ -389,11 +394,6 @@ class _WinnerPool(torch.autograd.Function):
             normed, mean, rstd = torch.native_layer_norm(pre_norm[i], (weight.numel(),), weight, bias, ctx.eps[i])
             inputs.append(normed.relu_())
             stats.append((mean, rstd))
-        if ctx.fused:
-            grads = _fused_backward(
-                grad * positive, slots, last_normalized, last_rstd, points, pre_norm, params, ctx.eps
-            )
-            return None, None, None, None, None, None, None, None, *([None] * last), *grads
         grads: list[Tensor | None] = [None] * len(params)
         dh, *grads[4 * last : 4 * last + 4] = _last_layer_backward(
             grad * positive,
@@ -475,7 +475,7 @@ def _fused_backward(
     return [*earlier, d_weight, d_bias, d_norm_weight, d_norm_bias]
 
 
-FUSED_BACKWARD_TILE_ROWS = 256
+FUSED_BACKWARD_TILE_ROWS = 512
 """Winner rows per tile of the fused backward: a tile's activations and gradients stay in a core's cache."""
 
 
