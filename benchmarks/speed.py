@@ -114,13 +114,23 @@ def build_policy(variant: str, device: str, weights: str, **config):
 
 def training_flops_per_sample(policy, batch) -> float:
     """FLOPs of one training step (loss forward + backward) per sample, counted by torch's FLOP counter over the ops
-    that ran (matrix products; the winners-only backward counts its own rows)."""
+    that ran (matrix products; the winners-only backward counts its own rows). The counter cannot see inside the
+    fused winner search's C++ operator, so the step is counted with the eager search, which runs the same matrix
+    products op by op (the same shapes' arithmetic: the MLP over every point, then the winners' backward)."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    encoder = getattr(getattr(policy.model, "obs_encoder", None), "pointcloud", None)
+    search = getattr(encoder, "winner_search", None)
+    if search in ("auto", "fused"):
+        encoder.winner_search = "eager"
     counter = FlopCounterMode(display=False)
-    with counter:
-        loss, _ = policy.forward(batch)
-        loss.backward()
+    try:
+        with counter:
+            loss, _ = policy.forward(batch)
+            loss.backward()
+    finally:
+        if search in ("auto", "fused"):
+            encoder.winner_search = search
     policy.model.zero_grad(set_to_none=True)
     return counter.get_total_flops() / batch[OBS_STATE].shape[0]
 

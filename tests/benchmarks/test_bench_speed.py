@@ -44,3 +44,21 @@ def test_both_sides_train_and_act_on_the_same_weights(sides):
         assert kinds == ["chunk"] + ["queued"] * 6 + ["history"]
     assert sides.weights_shared  # the working tree loaded the baseline's state dict
     assert (Path(sides.weights("tiny"))).is_file()
+
+
+def test_flops_are_counted_through_the_eager_search_and_the_setting_comes_back():
+    """The FLOP counter cannot see inside the fused search's C++ operator: the default's step (fused) counts the same
+    FLOPs as the eager search's, and the policy keeps its own setting afterwards."""
+    import torch
+
+    from benchmarks.speed import training_flops_per_sample
+    from fixtures.configs import make_batch, make_config
+    from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+
+    torch.manual_seed(0)
+    counts = {}
+    for search in ("auto", "eager"):
+        policy = PocketDP3Policy(make_config(n_points=64, pointnet_winner_search=search)).train()
+        counts[search] = training_flops_per_sample(policy, make_batch(policy.config, 4))
+        assert policy.model.obs_encoder.pointcloud.winner_search == search
+    assert counts["auto"] == counts["eager"] > 0
