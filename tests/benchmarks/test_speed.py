@@ -24,6 +24,7 @@ from fixtures.speed_today import (
     sketch,
     sketch_positions,
 )
+from fixtures.winners import pool_through_winners
 from lerobot_pocketdp3.depth import PointCloudPipeline
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 from lerobot_pocketdp3.network import encoder as encoder_module
@@ -228,18 +229,7 @@ def _winner_pool(enc: PointCloudEncoder, points: torch.Tensor, bucket: int = 1, 
     backward through the C++ operator (float32)."""
     found = enc._winners_no_grad(points, keep_pre_norm=True, bucket=bucket)
     assert found.winners.numel() % bucket == 0
-    return _WinnerPool.apply(
-        enc.point_mlp,
-        fused,
-        found.maxima,
-        found.slots,
-        found.positive,
-        found.last_normalized,
-        found.last_rstd,
-        points.reshape(-1, points.shape[-1])[found.winners],
-        *found.pre_norm,
-        *enc.point_mlp.parameters(),
-    )
+    return pool_through_winners(enc, points, found, fused)
 
 
 @pytest.mark.parametrize("hidden_dims", [(24,), (16, 24), (16, 32, 24)])

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from fixtures.configs import make_batch, make_config
+from fixtures.winners import pool_through_winners
 from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
 from lerobot_pocketdp3.network import native
 from lerobot_pocketdp3.network.encoder import PointCloudEncoder
@@ -171,23 +172,11 @@ def test_fused_backward_is_the_eager_backward(hidden_dims, tile_rows, monkeypatc
     points = torch.randn(6, 40, 3)
     found = enc._winners_no_grad(points, keep_pre_norm=True, bucket=16)
     assert not found.positive[:, :3].any() and found.positive[:, 3:].any()
-    winner_points = points.reshape(-1, 3)[found.winners]
     params = list(enc.point_mlp.parameters())
     upstream = torch.randn(found.maxima.shape)
-    grads = {}
-    for fused in (False, True):
-        pooled = encoder_module._WinnerPool.apply(
-            enc.point_mlp,
-            fused,
-            found.maxima,
-            found.slots,
-            found.positive,
-            found.last_normalized,
-            found.last_rstd,
-            winner_points,
-            *found.pre_norm,
-            *params,
-        )
-        grads[fused] = torch.autograd.grad(pooled, params, upstream)
+    grads = {
+        fused: torch.autograd.grad(pool_through_winners(enc, points, found, fused), params, upstream)
+        for fused in (False, True)
+    }
     for (name, _), got, want in zip(enc.point_mlp.named_parameters(), grads[True], grads[False], strict=True):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * float(want.norm()), msg=name)

@@ -420,6 +420,47 @@ class _WinnerPool(torch.autograd.Function):
         return None, None, None, None, None, None, None, None, *([None] * last), *grads
 
 
+class _LastLayerTerms(NamedTuple):
+    """What the last layer's Gram-form backward needs besides the matrix products (:func:`_last_layer_backward`):
+    d_norm_weight, d_norm_bias (C,); entries S (B, C) at rows `rows` (B * C,), flat `slots`; per row the terms
+    offset a and scale c (K,); centered [W~ b~ 1] (C, H + 2)."""
+
+    d_norm_weight: Tensor
+    d_norm_bias: Tensor
+    entries: Tensor
+    rows: Tensor
+    offset: Tensor
+    scale: Tensor
+    centered: Tensor
+
+
+def _last_layer_terms(
+    pooled_grad: Tensor,
+    slots: Tensor,
+    normalized: Tensor,
+    rstd: Tensor,
+    weight: Tensor,
+    bias: Tensor,
+    norm_weight: Tensor,
+) -> _LastLayerTerms:
+    """:class:`_LastLayerTerms` from the pooled gradient (B, C), its rows `slots` (B, C), the normalized input x at
+    them (B, C), the LayerNorm's 1 / std per row (K,) and the layer's weight (C, H), bias and norm weight (C,)."""
+    c = slots.shape[1]
+    d_norm_bias, d_norm_weight = pooled_grad.sum(0), (pooled_grad * normalized).sum(0)
+    g = pooled_grad * norm_weight  # (B, C)
+    rows = slots.reshape(-1)
+    row_sums = torch.zeros(2, rstd.shape[0], dtype=rstd.dtype)
+    row_sums[0].index_add_(0, rows, g.reshape(-1))
+    row_sums[1].index_add_(0, rows, (g * normalized).reshape(-1))
+    offset = rstd * row_sums[0] / -c  # a (K,)
+    scale = rstd * rstd * row_sums[1] / -c  # c (K,)
+    entries = g * rstd[slots]  # S at the entries (B, C)
+    centered = torch.cat(
+        [weight - weight.mean(0), (bias - bias.mean()).unsqueeze(1), torch.ones_like(bias)[:, None]], 1
+    )  # (C, H + 2)
+    return _LastLayerTerms(d_norm_weight, d_norm_bias, entries, rows, offset, scale, centered)
+
+
 def _fused_backward(
     pooled_grad: Tensor,
     slots: Tensor,
@@ -436,43 +477,31 @@ def _fused_backward(
     through tiles of rows (the earlier layers' LayerNorm and ReLU recomputed, P = h^T A, S^T h, then every earlier
     layer's backward) and sums the weight gradients over them. Returns every parameter's gradient, in order."""
     last = len(params) // 4 - 1
-    weight, bias, norm_weight = params[4 * last], params[4 * last + 1], params[4 * last + 2]
+    weight, bias, norm_weight = params[4 * last].detach(), params[4 * last + 1], params[4 * last + 2]
     k, (b, c) = points.shape[0], slots.shape
     width = weight.shape[1]
-    d_norm_bias, d_norm_weight = pooled_grad.sum(0), (pooled_grad * normalized).sum(0)
-    g = pooled_grad * norm_weight  # (B, C)
-    rows = slots.reshape(-1)
-    row_sums = torch.zeros(2, k, dtype=points.dtype)
-    row_sums[0].index_add_(0, rows, g.reshape(-1))
-    row_sums[1].index_add_(0, rows, (g * normalized).reshape(-1))
-    offset = rstd * row_sums[0] / -c  # a (K,)
-    scale = rstd * rstd * row_sums[1] / -c  # c (K,)
-    entries = g * rstd[slots]  # S at the entries (B, C)
-    weight = weight.detach()
-    centered = torch.cat(
-        [weight - weight.mean(0), (bias - bias.mean()).unsqueeze(1), torch.ones_like(bias)[:, None]], 1
-    )  # [W~ b~ 1] (C, H + 2)
-    order = torch.argsort(rows, stable=True)
+    t = _last_layer_terms(pooled_grad, slots, normalized, rstd, weight, bias, norm_weight)
+    order = torch.argsort(t.rows, stable=True)
     starts = torch.zeros(k + 1, dtype=torch.long)
-    torch.cumsum(torch.bincount(rows, minlength=k), 0, out=starts[1:])
+    torch.cumsum(torch.bincount(t.rows, minlength=k), 0, out=starts[1:])
     op = native.winner_backward_op()
     p, sparse_w, *earlier = op(
         points,
         pre_norm,
         [t.detach() for t in params],
         eps,
-        scale,
-        offset,
-        rows[order],
+        t.scale,
+        t.offset,
+        t.rows[order],
         torch.arange(c).repeat(b)[order],
-        entries.reshape(-1)[order],
+        t.entries.reshape(-1)[order],
         starts,
-        centered.t() @ weight,
+        t.centered.t() @ weight,
         FUSED_BACKWARD_TILE_ROWS,
     )
-    d_weight = sparse_w.addmm_(centered, p.t())
-    d_bias = entries.sum(0) + centered @ torch.cat([p[:, width], torch.stack([scale.sum(), offset.sum()])])
-    return [*earlier, d_weight, d_bias, d_norm_weight, d_norm_bias]
+    d_weight = sparse_w.addmm_(t.centered, p.t())
+    d_bias = t.entries.sum(0) + t.centered @ torch.cat([p[:, width], torch.stack([t.scale.sum(), t.offset.sum()])])
+    return [*earlier, d_weight, d_bias, t.d_norm_weight, t.d_norm_bias]
 
 
 FUSED_BACKWARD_TILE_ROWS = 512
@@ -507,17 +536,8 @@ def _last_layer_backward(
     """
     k, width = h.shape
     b, c = slots.shape
-    d_norm_bias, d_norm_weight = pooled_grad.sum(0), (pooled_grad * normalized).sum(0)
-    g = pooled_grad * norm_weight  # (B, C)
-    rows = slots.reshape(-1)
-    row_sums = torch.zeros(2, k, dtype=h.dtype)
-    row_sums[0].index_add_(0, rows, g.reshape(-1))
-    row_sums[1].index_add_(0, rows, (g * normalized).reshape(-1))
-    a = rstd * row_sums[0] / -c  # (K,)
-    scale = rstd * rstd * row_sums[1] / -c  # (K,)
-    entries = g * rstd[slots]  # S at the entries (B, C)
-    centered = torch.cat(
-        [weight - weight.mean(0), (bias - bias.mean()).unsqueeze(1), torch.ones_like(bias)[:, None]], 1
+    d_norm_weight, d_norm_bias, entries, rows, a, scale, centered = _last_layer_terms(
+        pooled_grad, slots, normalized, rstd, weight, bias, norm_weight
     )
     aug = torch.empty(k, width + 2, dtype=h.dtype)  # A
     torch.mul(h, scale.unsqueeze(1), out=aug[:, :width])

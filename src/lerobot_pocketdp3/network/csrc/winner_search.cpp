@@ -26,12 +26,14 @@
 
 namespace {
 
-// Adds the bias to the row in place and returns the LayerNorm's 1 / std of the row (its mean goes to *mean).
-inline float bias_and_moments(float* row, int64_t width, const float* bias, float eps, float* mean) {
+// Returns the LayerNorm's 1 / std of the row (its mean goes to *mean); with AddBias, first adds `bias` to the row in
+// place, in the same pass.
+template <bool AddBias>
+inline float row_moments(float* row, int64_t width, const float* bias, float eps, float* mean) {
   float sum = 0.f;
 #pragma omp simd reduction(+ : sum)
   for (int64_t c = 0; c < width; ++c) {
-    row[c] += bias[c];
+    if constexpr (AddBias) row[c] += bias[c];
     sum += row[c];
   }
   const float mu = sum / static_cast<float>(width);
@@ -43,6 +45,10 @@ inline float bias_and_moments(float* row, int64_t width, const float* bias, floa
   }
   *mean = mu;
   return 1.f / std::sqrt(squares / static_cast<float>(width) + eps);
+}
+
+inline float bias_and_moments(float* row, int64_t width, const float* bias, float eps, float* mean) {
+  return row_moments<true>(row, width, bias, eps, mean);
 }
 
 struct Layer {
@@ -308,22 +314,13 @@ std::vector<at::Tensor> pointnet_winner_backward(const at::Tensor& points, at::T
         const float* g = params[4 * l + 2].data_ptr<float>();
         const float* be = params[4 * l + 3].data_ptr<float>();
         const float e = static_cast<float>(eps[l]);
-        const float* zp = pre_norm[l].data_ptr<float>() + r0 * w;
+        float* zp = pre_norm[l].data_ptr<float>() + r0 * w;  // read only (no bias added)
         float* xp = xhat[l].data_ptr<float>();
         float* hp = h[l].data_ptr<float>();
         for (int64_t i = 0; i < n; ++i) {
-          const float* row = zp + i * w;
-          float sum = 0.f;
-#pragma omp simd reduction(+ : sum)
-          for (int64_t c = 0; c < w; ++c) sum += row[c];
-          const float mean = sum / static_cast<float>(w);
-          float squares = 0.f;
-#pragma omp simd reduction(+ : squares)
-          for (int64_t c = 0; c < w; ++c) {
-            const float d = row[c] - mean;
-            squares += d * d;
-          }
-          const float r = 1.f / std::sqrt(squares / static_cast<float>(w) + e);
+          float* row = zp + i * w;
+          float mean;
+          const float r = row_moments<false>(row, w, nullptr, e, &mean);
           rstd[l][i] = r;
 #pragma omp simd
           for (int64_t c = 0; c < w; ++c) {
