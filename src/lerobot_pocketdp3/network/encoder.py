@@ -47,9 +47,12 @@ class PointCloudEncoder(nn.Module):
     winning points only (each appears once), whose features are pooled by gathering. Max-pooling sends each
     channel's gradient to its one arg-max point, so the points that win no channel get no gradient: the
     loss and every gradient are those of the dense path (`winners_backward=False`), up to float rounding,
-    with the backward pass on the winning points only (at most one per channel). With `winner_search="compile"`
-    the search pass over all points runs on a CPU as one torch.compile program per chunk shape (LayerNorm, ReLU
-    and the max reductions fused): the same winners, except between points whose values differ by float rounding.
+    with the backward pass on the winning points only (at most one per channel). On a CPU, `winner_search` picks
+    how the search pass over all points runs: "fused" (what "auto", the default, runs in float32 without autocast
+    where the C++ operator of :mod:`.native` builds) as one C++ call, the threads taking whole clouds, with its
+    backward in C++ too (:func:`_fused_backward`); "compile" as one torch.compile program per chunk shape (LayerNorm,
+    ReLU and the max reductions fused); "eager" op by op. All find the same winners, except between points whose
+    values differ by float rounding.
 
     On a CPU in float32 (no autocast) the winners' features are not recomputed (:class:`_WinnerPool`): the pooled
     features are the search's maxima, and the backward pass goes through the layers from the Linear outputs the
@@ -488,7 +491,7 @@ def _fused_backward(
     p, sparse_w, *earlier = op(
         points,
         pre_norm,
-        [t.detach() for t in params],
+        [param.detach() for param in params],
         eps,
         t.scale,
         t.offset,
