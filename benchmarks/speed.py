@@ -119,18 +119,15 @@ def training_flops_per_sample(policy, batch) -> float:
     products op by op (the same shapes' arithmetic: the MLP over every point, then the winners' backward)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    encoder = getattr(getattr(policy.model, "obs_encoder", None), "pointcloud", None)
-    search = getattr(encoder, "winner_search", None)
-    if search in ("auto", "fused"):
-        encoder.winner_search = "eager"
+    encoder = policy.model.obs_encoder.pointcloud
+    search, encoder.winner_search = encoder.winner_search, "eager"
     counter = FlopCounterMode(display=False)
     try:
         with counter:
             loss, _ = policy.forward(batch)
             loss.backward()
     finally:
-        if search in ("auto", "fused"):
-            encoder.winner_search = search
+        encoder.winner_search = search
     policy.model.zero_grad(set_to_none=True)
     return counter.get_total_flops() / batch[OBS_STATE].shape[0]
 

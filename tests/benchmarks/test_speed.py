@@ -158,7 +158,8 @@ def test_first_max_by_blocks_is_torch_max(n, values):
 # the exact (today's fp32) gradients: per tensor, over the sketched entries, the new bf16 gradient must be as close
 # to them as today's bf16 gradient (saved from an AVX2 CPU), within 25% + 0.01 (measured: at most 9.4% farther;
 # over 64 entries the ratio is noisier than over a whole tensor); a wrong gradient is ~100% off.
-# (512, 8, 300): no-grad chunks of 300 points, smaller than a cloud.
+# (512, 8, 300): the eager search's no-grad chunks of 300 points, smaller than a cloud (the fused search, the fp32
+# default, takes whole clouds and has no chunks).
 @pytest.mark.parametrize("n_points,batch_size,chunk_points", [(64, 4, None), (512, 8, None), (512, 8, 300)])
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_training_step_matches_today(n_points, batch_size, chunk_points, precision):
@@ -166,6 +167,7 @@ def test_training_step_matches_today(n_points, batch_size, chunk_points, precisi
     new = _policy(n_points=n_points)
     if chunk_points is not None:
         new.model.obs_encoder.pointcloud.CPU_CHUNK_POINTS = chunk_points
+        new.model.obs_encoder.pointcloud.winner_search = "eager"
     loss, grads = loss_and_grads(new, _saved_batch(case), torch.bfloat16 if precision == "bf16" else None)
     if precision == "bf16":
         # bf16 products round as the CPU's kernels round them (oneDNN has AMX, AVX-512 and AVX2 ones), so the saved

@@ -172,7 +172,8 @@ class PointCloudEncoder(nn.Module):
         then over one block (:func:`_first_max_by_blocks`); the compiled search fuses `amax` and an equality pass
         (:func:`_first_equal_to_max`: the first point whose value equals the maximum, the same float on both sides,
         so the test is exact). A chunk with NaN features takes `torch.max`'s arg-max over all its points, so that
-        they reach the loss as in the dense path.
+        they reach the loss as in the dense path. The fused search (:meth:`_winners_fused`) returns the same fields
+        from one C++ call, with no chunks.
         """
         if self._search_kind(points) == "fused":
             return self._winners_fused(points, keep_pre_norm, bucket)
