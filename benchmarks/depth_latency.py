@@ -5,7 +5,8 @@ Stage by stage, batch 1, medians over calls cycling through the frames of a Meta
 at 480 x 640 (uint16 millimetres, as a RealSense delivers them), through the policy's own preprocessor (the
 ``pocketdp3_depth_to_pointcloud`` step, batching, normalisation), ``select_action`` right after ``reset`` (the
 step that samples a new chunk, the slowest of a control loop) and the postprocessor. The depth step and the
-policy run once per configuration asked for: each inference backend (``--backends``) at each torch thread count
+policy run once per configuration asked for: each inference backend (``--backends``) and FPS search height
+(``--fps-search-heights``: the default tree, and 0, no tree, the C++ operator) at each torch thread count
 (``--policy-threads``; a control loop may set ``torch.set_num_threads`` itself). Against, in the same run and at
 ``--threads``, the straightforward numpy path: every pixel back-projected at full resolution, cropped, and
 farthest point sampling over every cropped point (with ``fpsample``, as the package's own function does; and
@@ -143,6 +144,14 @@ def main() -> None:
         default=[1, 2],
         help="torch thread counts of the depth step's chain (default 1 2); the baselines run at --threads",
     )
+    parser.add_argument(
+        "--fps-search-heights",
+        type=lambda v: None if v == "default" else int(v),
+        nargs="+",
+        default=[None, 0],
+        help="the depth step's FPS search heights (config depth_fps_search_height; 'default': its default tree; "
+        "0: no tree, the C++ operator) (default: default 0)",
+    )
     args = parser.parse_args()
     device = setup(args)
     calls = 20 if args.quick else args.calls
@@ -165,7 +174,7 @@ def main() -> None:
     }
     outputs = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
 
-    def policy_for(backend: str):
+    def policy_for(backend: str, search_height: int | None = None):
         cfg = PocketDP3Config(
             variant="tiny",
             num_inference_steps=2,
@@ -176,18 +185,21 @@ def main() -> None:
             depth_camera=calib.to_dict(),
             depth_box=(*box.low, *box.high),
             inference_backend=backend,
+            depth_fps_search_height=search_height,
         )
         torch.manual_seed(0)  # the same weights for every backend
         return PocketDP3Policy(cfg).to(device).eval(), *make_pocketdp3_pre_post_processors(cfg, dataset_stats=stats)
 
-    policies = {backend: policy_for(backend) for backend in dict.fromkeys(["eager", *args.backends])}
+    settings = [(b, h) for b in args.backends for h in args.fps_search_heights]
+    policies = {key: policy_for(*key) for key in dict.fromkeys([("eager", None), *settings])}
     chains = {}
     for threads in args.policy_threads:  # one thread count after the other (an idle OpenMP team can linger)
-        for backend in args.backends:
+        for backend, height in settings:
             name = f"ours: the depth step, {backend}, {threads} torch thread{'s' if threads > 1 else ''}"
-            chains[name] = (Chain(*policies[backend], threads=threads), calls)
+            name += "" if height is None else f", FPS search height {height}"
+            chains[name] = (Chain(*policies[backend, height], threads=threads), calls)
     # The baselines feed points into the same preprocessor (its depth step passes existing points through).
-    eager = policies["eager"]
+    eager = policies["eager", None]
     chains.update(
         {
             f"straightforward: every pixel, FPS (fpsample) over all cropped points, eager, {args.threads} threads": (

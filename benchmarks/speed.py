@@ -21,7 +21,8 @@ parts:
 2. **Latency**, batch 1, tiny and base at 2 DDIM steps: model only (normalised batch -> ``predict_action_chunk``)
    and end to end (128x128 depth -> points -> LeRobot preprocessor -> sampling -> postprocessor), with stages, each
    revision through its own depth -> points path; plus the new code with ``fps_search_height=4`` (the FPS search on
-   a height-4 KD-tree from the same start point: the same points here, where no two candidates tie; an option); and,
+   a height-4 KD-tree from the same start point: the same points here, where no two candidates tie; an option) and
+   ``fps_search_height=0`` (no tree: the C++ operator checks every point at every step, from the same start); and,
    as ``select_action`` runs a chunk step, the newest observation only encoded in the call, the previous one's
    feature kept from the call before (a policy with ``n_action_steps=1``, so that every call samples). Control
    steps through ``select_action``: the median of each kind of step.
@@ -505,6 +506,10 @@ def _latency_rows(sides: Sides, amp: bool) -> list[tuple[str, str, object]]:
                     f"new, {variant}, compiled, FPS search height 4, previous observation encoded",
                     {"via_select": True, "fps_search_height": 4, "compiled": True},
                 ),
+                (
+                    f"new, {variant}, compiled, FPS with no tree (height 0), previous observation encoded",
+                    {"via_select": True, "fps_search_height": 0, "compiled": True},
+                ),
             ]
         rows += [(name, base, sides.make(sides.new, "LatencyImpl", **kw, **extra)) for name, extra in new]
         if variant == "tiny" and amp:  # bf16 is native here: lerobot-eval autocasts an automatic-precision checkpoint
@@ -565,6 +570,11 @@ def bench_episode(sides: Sides, n_chunks: int, rounds: int):
                 f"new, {variant}, compiled, FPS search height 4",
                 base,
                 sides.make(sides.new, "LatencyImpl", compiled=True, fps_search_height=4, **kw),
+            ),
+            (
+                f"new, {variant}, compiled, FPS with no tree (height 0)",
+                base,
+                sides.make(sides.new, "LatencyImpl", compiled=True, fps_search_height=0, **kw),
             ),
         ]
     cycle = 1

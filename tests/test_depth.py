@@ -242,9 +242,15 @@ def test_step_error_names_the_missing_key():
         step.observation({"observation.state": torch.zeros(1, 6)})
 
 
-def test_fps_search_height_reaches_the_saved_step_and_is_refused_when_not_positive(tmp_path):
+def test_fps_search_height_reaches_the_saved_step_and_is_refused_when_negative(tmp_path):
     with pytest.raises(ValueError, match="depth_fps_search_height"):
-        depth_policy_config(depth_fps_search_height=0)
+        depth_policy_config(depth_fps_search_height=-1)
+    assert (
+        DepthToPointCloudStep.from_config(depth_policy_config(depth_fps_search_height=0)).get_config()[
+            "fps_search_height"
+        ]
+        == 0
+    )
     default = DepthToPointCloudStep.from_config(depth_policy_config())
     assert default.converter.fps_search_height is None and "fps_search_height" not in default.get_config()
     low = DepthToPointCloudStep.from_config(depth_policy_config(depth_fps_search_height=4))

@@ -120,9 +120,10 @@ def _min_sq_dist(points, chosen):
 
 
 @pytest.mark.parametrize("n_points", [700, 2500, 5000])
-@pytest.mark.parametrize("search_h", [3, 4, 5])
+@pytest.mark.parametrize("search_h", [0, 3, 4, 5])
 def test_fps_search_height_keeps_the_start_and_the_points(n_points, search_h):
-    """Another search tree from the same start: on a tie-free cloud, exactly the default's points, in order."""
+    """Another search tree (or none, 0: the C++ operator) from the same start: on a tie-free cloud, exactly the
+    default's points, in order."""
     pts = np.random.default_rng(n_points).uniform(-1, 1, size=(n_points, 3)).astype(np.float32) * [1.0, 0.4, 0.7]
     want = farthest_point_sampling(pts, 128)
     got = farthest_point_sampling(pts, 128, search_h=search_h)
@@ -133,15 +134,23 @@ def test_fps_search_height_keeps_the_start_and_the_points(n_points, search_h):
         d = _min_sq_dist(pts32, got[:k])
         np.testing.assert_allclose(_min_sq_dist(got[k : k + 1], got[:k]), d.max(), rtol=1e-6)
     # a plain other height starts elsewhere: the start is what search_h keeps
-    assert not np.array_equal(farthest_point_sampling(pts, 128, h=search_h)[0], want[0])
+    if search_h:
+        assert not np.array_equal(farthest_point_sampling(pts, 128, h=search_h)[0], want[0])
 
 
-@pytest.mark.parametrize("field", ["fps_tree_height", "fps_search_height"])
-def test_pipeline_refuses_a_tree_height_below_one(field):
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("fps_tree_height", 0, "a positive integer"),
+        ("fps_search_height", -1, r"None or an integer >= 0 \(0: no tree\)"),
+        ("fps_search_height", True, r"None or an integer >= 0 \(0: no tree\)"),
+    ],
+)
+def test_pipeline_refuses_a_tree_height_out_of_range(field, value, message):
     intr = CameraIntrinsics.from_fovy(45.0, 8, 8)
     pose = CameraPose(position=(0, 0, 1), rotation=((1, 0, 0), (0, 1, 0), (0, 0, 1)))
-    with pytest.raises(ValueError, match=rf"{field} must be (None or )?a positive integer, got {field}=0"):
-        PointCloudPipeline(intr, pose, CropBox(low=(0, 0, 0), high=(1, 1, 1)), **{field: 0})
+    with pytest.raises(ValueError, match=rf"{field} must be {message}, got {field}={value}"):
+        PointCloudPipeline(intr, pose, CropBox(low=(0, 0, 0), high=(1, 1, 1)), **{field: value})
 
 
 def test_fps_search_height_falls_back_when_the_start_moves(monkeypatch):
@@ -158,8 +167,8 @@ def test_fps_search_height_falls_back_when_the_start_moves(monkeypatch):
 
     monkeypatch.setattr(fpsample, "bucket_fps_kdline_sampling", start_moved)
     np.testing.assert_array_equal(farthest_point_sampling(pts, 64, search_h=4), want)
-    with pytest.raises(ValueError, match="FPS search tree height must be >= 1, got 0"):
-        farthest_point_sampling(pts, 64, search_h=0)
+    with pytest.raises(ValueError, match=r"FPS search tree height must be >= 0 \(0: no tree\), got -1"):
+        farthest_point_sampling(pts, 64, search_h=-1)
 
 
 def test_few_points_are_repeated_not_zero_padded():
@@ -315,5 +324,106 @@ def test_depth_step_fps_search_height_is_an_option():
     got = lower.convert_frame(frame)
     np.testing.assert_array_equal(got[0], want[0])
     assert len(np.unique(got, axis=0)) == 128
-    with pytest.raises(ValueError, match="fps_search_height must be None or a positive integer"):
-        DepthToPointCloud.from_calibration(**kwargs, fps_search_height=0)
+    none = DepthToPointCloud.from_calibration(**kwargs, fps_search_height=0).convert_frame(frame)
+    np.testing.assert_array_equal(none[0], want[0])
+    assert len(np.unique(none, axis=0)) == 128
+    with pytest.raises(ValueError, match="fps_search_height must be None or an integer >= 0"):
+        DepthToPointCloud.from_calibration(**kwargs, fps_search_height=-1)
+
+
+# -- farthest point sampling with no tree: the C++ operator -----------------------------------------
+
+
+def _fps_loop(points: np.ndarray, n: int, start: int) -> list[int]:
+    """Exact FPS as the operator's contract states it, in float32: the squared distance summed x, y, z in that
+    order; the next point the first of the farthest; a chosen point never again."""
+    nearest = np.full(len(points), np.inf, dtype=np.float32)
+    chosen = [start]
+    nearest[start] = -1
+    for _ in range(n - 1):
+        diff = points - points[chosen[-1]]
+        squared = diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1] + diff[:, 2] * diff[:, 2]
+        nearest = np.where(nearest < 0, nearest, np.minimum(nearest, squared))
+        chosen.append(int(np.argmax(nearest)))
+        nearest[chosen[-1]] = -1
+    return chosen
+
+
+def _fps_op():
+    from lerobot_pocketdp3.network import native
+
+    return native.farthest_point_sampling_op()
+
+
+@pytest.mark.parametrize(
+    ("cloud", "n", "start"),
+    [
+        ("uniform", 64, 0),
+        ("uniform", 300, 123),
+        ("grid", 200, 5),  # every distance a small integer: ties at every step, broken by the first index
+        ("repeated", 50 * 6, 7),  # 50 points, each 6 times: the last steps choose among distance-0 copies
+        ("short", 17, 16),  # fewer points than the operator's 16-point blocks, one padded block
+        ("short", 1, 3),
+    ],
+)
+def test_fps_operator_is_the_plain_loop(cloud, n, start):
+    """The operator's indices are the plain loop's, ties and copies included, each point at most once."""
+    import torch
+
+    rng = np.random.default_rng(len(cloud) + n)
+    if cloud == "uniform":
+        pts = rng.uniform(-1, 1, size=(1000, 3))
+    elif cloud == "grid":
+        pts = np.stack(np.meshgrid(*[np.arange(8)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    elif cloud == "repeated":
+        pts = np.repeat(rng.normal(size=(50, 3)), 6, axis=0)
+    else:
+        pts = rng.normal(size=(17, 3))
+    pts = pts.astype(np.float32)
+    got = _fps_op()(torch.from_numpy(pts), n, start)
+    assert got.dtype == torch.int64 and got.shape == (n,)
+    assert got.tolist() == _fps_loop(pts, n, start)
+    assert len(set(got.tolist())) == n
+
+
+@pytest.mark.parametrize(
+    ("points", "n", "start", "message"),
+    [
+        (np.zeros((10, 3), np.float64), 4, 0, "needs float32 points"),
+        (np.zeros((10, 2), np.float32), 4, 0, r"shape \(M, 3\)"),
+        (np.zeros((10, 3), np.float32), 11, 0, "cannot sample 11 points from a cloud of 10"),
+        (np.zeros((10, 3), np.float32), 0, 0, "cannot sample 0 points"),
+        (np.zeros((10, 3), np.float32), 4, 10, r"start index must be in \[0, 10\), got 10"),
+        (np.array([[0, 0, 0], [1, np.nan, 0], [2, 0, 0]], np.float32), 2, 0, "finite points.*at point 1"),
+    ],
+)
+def test_fps_operator_refuses_bad_input_with_one_error(points, n, start, message):
+    import torch
+
+    with pytest.raises(RuntimeError, match=message):
+        _fps_op()(torch.from_numpy(points), n, start)
+
+
+def test_fps_without_a_tree_falls_back_to_the_tree_with_one_warning(monkeypatch, caplog):
+    """Where the C++ operator cannot be built, search height 0 searches the height-h tree (the default's points)
+    and says so once; not at all when it can (the cached check cleared around the test)."""
+    import logging
+
+    from lerobot_pocketdp3.network import native
+
+    pts = np.random.default_rng(5).uniform(size=(900, 3)).astype(np.float32)
+    want = farthest_point_sampling(pts, 64)
+
+    def fail():
+        raise native.NativeBuildError("no C++ compiler found (test)")
+
+    native.farthest_point_sampling_available.cache_clear()
+    monkeypatch.setattr(native, "farthest_point_sampling_op", fail)
+    try:
+        with caplog.at_level(logging.WARNING, logger="lerobot_pocketdp3.network.native"):
+            for _ in range(3):
+                np.testing.assert_array_equal(farthest_point_sampling(pts, 64, search_h=0), want)
+    finally:
+        native.farthest_point_sampling_available.cache_clear()
+    warnings = [r.getMessage() for r in caplog.records if "could not build its C++ operators" in r.getMessage()]
+    assert len(warnings) == 1 and "fps_search_height=0" in warnings[0]

@@ -163,9 +163,11 @@ class PocketDP3Config(PreTrainedConfig):
         depth_scale: Metres per raw unit of integer depth with per-frame calibration; None means 1e-3
             (millimetres, as LeRobot records depth; 2.5e-4 for an L515). A camera file carries its own.
         depth_fps_search_height: KD-tree height of the depth step's farthest point sampling search. None (default)
-            is fpsample's own tree; 4 searches a lower tree from the same start point: faster per frame, the same
-            points except where two candidates tie in float32, where the trees break the tie differently (so it
-            is an option; benchmarks/depth_latency.py).
+            is fpsample's own tree; 4 searches a lower tree from the same start point, 0 searches with no tree
+            (every point checked at every step, in PocketDP3's C++ operator, built on first use; the tree of
+            height 7 where it cannot be built, with one warning): faster per frame, the same points except where
+            two candidates tie in float32, which each search breaks its own way (so it is an option;
+            benchmarks/depth_latency.py).
     """
 
     use_amp: bool | None = None

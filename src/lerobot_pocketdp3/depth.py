@@ -140,8 +140,9 @@ class PointCloudSettings:
             (4 on a 640 x 480 frame keeps 160 x 120, about DP3's 128 x 128); 1 keeps every pixel.
         max_points_before_fps: at most this many cropped points reach farthest point sampling (None: all).
         fps_tree_height: KD-tree height of farthest point sampling; its tree's first point is the start.
-        fps_search_height: KD-tree height of the search (None: ``fps_tree_height``). 4 is faster on clouds of a
-            few thousand points, starts at the same point, and gives the same points except where two candidates
+        fps_search_height: KD-tree height of the search (None: ``fps_tree_height``). 4, and 0 (no tree: every
+            point checked at every step by PocketDP3's C++ operator, built on first use) are faster on clouds of a
+            few thousand points, start at the same point, and give the same points except where two candidates
             are equally far from the chosen ones (float32 ties)
             (:func:`lerobot_pocketdp3.pointcloud.farthest_point_sampling`).
         float_unit: the unit of float depth, "mm" (LeRobot's reader) or "m"; integer depth is raw units times
@@ -168,10 +169,13 @@ class PointCloudSettings:
             value = getattr(self, label)
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"{label} must be a positive integer, got {label}={value!r}")
-        for label in ("max_points_before_fps", "fps_search_height"):
+        for label, least in (("max_points_before_fps", 1), ("fps_search_height", 0)):
             value = getattr(self, label)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1):
-                raise ValueError(f"{label} must be None or a positive integer, got {label}={value!r}")
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least
+            ):
+                kind = "a positive integer" if least else "an integer >= 0 (0: no tree)"
+                raise ValueError(f"{label} must be None or {kind}, got {label}={value!r}")
         if self.max_points_before_fps is not None and self.max_points_before_fps < self.n_points:
             raise ValueError(
                 f"max_points_before_fps ({self.max_points_before_fps}) must be at least n_points ({self.n_points})"

@@ -369,11 +369,16 @@ def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7, sear
     search tree is faster, on much larger ones slower (docs/benchmarks.md). If the start was not kept (a split
     value rounded onto the start point's coordinate), the plain height-``h`` call is made.
 
+    ``search_h=0`` searches with no tree, from the same start: every point is checked at every step, in
+    PocketDP3's C++ operator (``torch.ops.lerobot_pocketdp3.farthest_point_sampling``, built on first use; ties go
+    to the first point in ``points``). Where it cannot be built, one warning says so and the height-``h`` search
+    runs instead.
+
     Args:
         points: (M, 3) points, M >= ``n_samples``.
         n_samples: number of points to keep.
         h: KD-tree height of the bucket method; its tree's first point is the start.
-        search_h: KD-tree height of the search (None: ``h``).
+        search_h: KD-tree height of the search (None: ``h``; 0: no tree, the C++ operator).
 
     Returns:
         (n_samples, 3) float32, a subset of ``points`` (every point when ``n_samples == M``).
@@ -385,8 +390,8 @@ def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7, sear
         raise ValueError(f"points must have shape (M, 3), got {pts.shape}")
     if not 0 < n_samples <= len(pts):
         raise ValueError(f"cannot sample {n_samples} points from a cloud of {len(pts)}")
-    if search_h is not None and search_h < 1:
-        raise ValueError(f"the FPS search tree height must be >= 1, got {search_h}")
+    if search_h is not None and search_h < 0:
+        raise ValueError(f"the FPS search tree height must be >= 0 (0: no tree), got {search_h}")
     if n_samples == len(pts):
         return pts.copy()
     if n_samples == 1:
@@ -396,7 +401,15 @@ def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7, sear
         return max(1, min(height, int(math.log2(len(pts)))))
 
     height = clamp(h)
-    search = clamp(search_h) if search_h is not None else height
+    if search_h == 0:
+        from lerobot_pocketdp3.network import native
+
+        if native.farthest_point_sampling_available():
+            import torch
+
+            start = int(fpsample.bucket_fps_kdline_sampling(pts, 1, h=height, start_idx=0)[0])
+            return pts[native.farthest_point_sampling_op()(torch.from_numpy(pts), n_samples, start).numpy()]
+    search = clamp(search_h) if search_h else height
     if search != height:
         start = int(fpsample.bucket_fps_kdline_sampling(pts, 1, h=height, start_idx=0)[0])
         swapped = pts.copy()
@@ -426,7 +439,7 @@ def sample_fixed_size(
         min_points: fewest points accepted; fewer raises :class:`ValueError`.
         box: the crop box, named in the error message when given.
         h: KD-tree height for :func:`farthest_point_sampling` (its first point is the start).
-        search_h: KD-tree height of the search in :func:`farthest_point_sampling` (None: ``h``).
+        search_h: KD-tree height of the search in :func:`farthest_point_sampling` (None: ``h``; 0: no tree).
     """
     if n_points <= 0:
         raise ValueError(f"n_points must be positive, got {n_points}")

@@ -1,7 +1,8 @@
 """The fused winner search (`pointnet_winner_search="fused"`, the default's float32 path on a CPU): the C++ operator
-of `lerobot_pocketdp3.network.native` finds the eager search's winners and keeps what the backward needs at them; its
-build is cached, leaves nothing behind when it fails, and a machine where it cannot be built gets one warning (the
-default) or one error naming the eager search (asked for by name)."""
+of `lerobot_pocketdp3.network.native` finds the eager search's winners and keeps what the backward needs at them; the
+library's build is cached, leaves nothing behind when it fails, and a machine where it cannot be built gets one
+warning (the default) or one error naming the eager search (asked for by name). The library's farthest point sampling
+is tested with the point pipeline (tests/test_pointcloud.py)."""
 
 import logging
 
@@ -106,6 +107,8 @@ def test_a_failed_build_leaves_nothing_behind(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     (tmp_path / "lerobot_pocketdp3").mkdir()
     (tmp_path / "lerobot_pocketdp3" / "killed.so.tmp").write_bytes(b"half")  # what a killed build leaves
+    (tmp_path / "lerobot_pocketdp3" / "killed.build").mkdir()
+    (tmp_path / "lerobot_pocketdp3" / "killed.build" / "winner_search.o").write_bytes(b"half")
     with pytest.raises(native.NativeBuildError, match="failed to build winner_search.cpp"):
         native.build("false")  # /usr/bin/false: exits 1
     assert sorted(p.name for p in (tmp_path / "lerobot_pocketdp3").iterdir()) == [".lock"]
@@ -115,16 +118,20 @@ def test_a_failed_build_leaves_nothing_behind(tmp_path, monkeypatch):
 
 
 def test_the_build_is_cached_under_the_source_and_torch(tmp_path, monkeypatch):
-    """The library's name follows the source and torch: the same inputs name the same file, another source
-    another one (so an upgrade of either builds anew)."""
+    """The library's name follows the sources and torch: the same inputs name the same file, another version of
+    either source another one (so an upgrade builds anew)."""
     cxx = native.compiler()
     first = native._library_path(cxx)
     assert first == native._library_path(cxx) and first.parent == native.cache_dir()
     assert torch.backends.cpu.get_cpu_capability().lower() in first.name
-    changed = tmp_path / "winner_search.cpp"
-    changed.write_text(native.SOURCE.read_text() + "\n// changed\n")
-    monkeypatch.setattr(native, "SOURCE", changed)
-    assert native._library_path(cxx) != first
+    for i, source in enumerate(native.SOURCES):
+        changed = tmp_path / source.name
+        changed.write_text(source.read_text() + "\n// changed\n")
+        sources = list(native.SOURCES)
+        sources[i] = changed
+        monkeypatch.setattr(native, "SOURCES", tuple(sources))
+        assert native._library_path(cxx) != first
+        monkeypatch.undo()
 
 
 @pytest.fixture

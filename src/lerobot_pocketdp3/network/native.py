@@ -1,8 +1,10 @@
-"""The network's C++ CPU operators, built with the machine's C++ compiler on first use (``pointnet_winner_search``).
+"""PocketDP3's C++ CPU operators, built with the machine's C++ compiler on first use.
 
-:func:`winner_search_op` compiles ``csrc/winner_search.cpp`` against the installed torch (seconds, once per machine,
-torch version and source; the log says how long it took) and loads it as
-``torch.ops.lerobot_pocketdp3.pointnet_winner_search``. The shared library is cached in
+The first of :func:`winner_search_op`, :func:`winner_backward_op` and :func:`farthest_point_sampling_op` to be called
+compiles the sources in ``csrc/`` into one library against the installed torch (seconds, once per machine, torch
+version and source; the log says how long it took) and loads it: ``torch.ops.lerobot_pocketdp3``'s
+``pointnet_winner_search`` and ``pointnet_winner_backward`` (the point encoder's training search) and
+``farthest_point_sampling`` (the point pipeline's search with no tree). The shared library is cached in
 ``$TORCH_EXTENSIONS_DIR/lerobot_pocketdp3`` (default ``~/.cache/torch_extensions``), under a name that holds a hash of
 everything it was built from, so a new source, torch or CPU class builds anew. It is compiled into a temporary file and
 renamed into place: a build that fails or is interrupted leaves no library behind. Nothing is built or loaded at import.
@@ -24,14 +26,15 @@ import shutil
 import subprocess
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
 
 logger = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("csrc") / "winner_search.cpp"
+CSRC = Path(__file__).with_name("csrc")
+SOURCES = (CSRC / "winner_search.cpp", CSRC / "farthest_point_sampling.cpp")
 
 _ARCH_FLAGS = {
     "AVX2": ["-mavx2", "-mfma", "-mf16c"],
@@ -40,7 +43,7 @@ _ARCH_FLAGS = {
 
 
 class NativeBuildError(RuntimeError):
-    """The C++ operator could not be built or loaded here (no C++ compiler, or the compiler failed)."""
+    """The C++ operators could not be built or loaded here (no C++ compiler, or the compiler failed)."""
 
 
 def cache_dir() -> Path:
@@ -59,36 +62,58 @@ def compiler() -> str | None:
     return next((path for name in ("c++", "g++", "clang++") if (path := shutil.which(name))), None)
 
 
-def compile_command(cxx: str, source: Path, output: Path) -> list[str]:
-    """The compiler's command line for `source` as a shared library at `output`, against this torch."""
+def compile_commands(cxx: str, sources: Sequence[Path], output: Path) -> tuple[list[list[str]], list[str]]:
+    """The compiler's command lines, against this torch: one per source (the object file beside `output`, named
+    after the source), then the one that links them into the shared library `output`."""
     root = Path(torch.__file__).parent
     includes = [root / "include", root / "include" / "torch" / "csrc" / "api" / "include"]
     libs = [root / "lib"]
     x86 = platform.machine() in ("x86_64", "AMD64")
     arch = _ARCH_FLAGS.get(torch.backends.cpu.get_cpu_capability(), []) if x86 else []
-    command = [cxx, "-O3", "-std=c++20", "-shared", "-fPIC", "-fopenmp", *arch]
-    command += [f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"]
-    command += [f"-I{p}" for p in includes]
-    command += [str(source), "-o", str(output)]
-    command += [f"-L{p}" for p in libs] + [f"-Wl,-rpath,{p}" for p in libs] + ["-lc10", "-ltorch_cpu", "-ltorch"]
+    flags = [cxx, "-O3", "-std=c++20", "-fPIC", "-fopenmp", *arch]
+    flags += [f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"]
+    flags += [f"-I{p}" for p in includes]
+    objects = [output.with_name(f"{source.stem}.o") for source in sources]
+    compiles = [[*flags, "-c", str(source), "-o", str(obj)] for source, obj in zip(sources, objects, strict=True)]
+    link = [cxx, "-shared", "-fopenmp", *map(str, objects), "-o", str(output)]
+    link += [f"-L{p}" for p in libs] + [f"-Wl,-rpath,{p}" for p in libs] + ["-lc10", "-ltorch_cpu", "-ltorch"]
     if platform.system() == "Darwin":
-        command += ["-undefined", "dynamic_lookup"]
-    return command
+        link += ["-undefined", "dynamic_lookup"]
+    return compiles, link
 
 
 def _library_path(cxx: str) -> Path:
     key = hashlib.sha256()
-    key.update(SOURCE.read_bytes())
-    key.update(" ".join(compile_command(cxx, Path("src.cpp"), Path("out.so"))).encode())
+    for source in SOURCES:
+        key.update(source.name.encode() + b"\0" + source.read_bytes())
+    compiles, link = compile_commands(cxx, [Path(s.name) for s in SOURCES], Path("out.so"))
+    key.update(repr([*compiles, link]).encode())
     key.update(torch.__version__.encode())
-    return cache_dir() / f"winner_search-{torch.backends.cpu.get_cpu_capability().lower()}-{key.hexdigest()[:16]}.so"
+    return cache_dir() / f"ops-{torch.backends.cpu.get_cpu_capability().lower()}-{key.hexdigest()[:16]}.so"
+
+
+def _run_all(commands: Sequence[list[str]], names: Sequence[str]) -> None:
+    """Runs the commands side by side; one :class:`NativeBuildError` naming the first that failed, with the tail of
+    its messages. None is left running when this returns or raises (an interrupt included)."""
+    procs = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for c in commands]
+    try:
+        results = [(proc.communicate()[1], proc.returncode) for proc in procs]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    for name, (stderr, code) in zip(names, results, strict=True):
+        if code != 0:
+            tail = "\n".join(stderr.strip().splitlines()[-15:])
+            raise NativeBuildError(f"{commands[0][0]} failed to build {name} (exit {code}):\n{tail}")
 
 
 def build(cxx: str | None = None) -> Path:
     """The built library's path, compiling it first if the cache lacks it; one :class:`NativeBuildError` on failure.
 
-    Processes that build at once (several ranks of a torchrun job) take turns on a lock file; the second finds the
-    library in place.
+    The sources compile side by side, in a temporary folder beside the library. Processes that build at once
+    (several ranks of a torchrun job) take turns on a lock file; the second finds the library in place.
     """
     if os.name != "posix":
         raise NativeBuildError(f"building the C++ operators needs a POSIX system, got {os.name=}")
@@ -107,54 +132,63 @@ def build(cxx: str | None = None) -> Path:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.exists():
             return path
-        for stale in path.parent.glob("*.so.tmp"):  # left by a build that was killed (none runs: the lock is ours)
-            stale.unlink(missing_ok=True)
-        logger.info("Building PocketDP3's C++ winner search (once per machine and torch version) into %s", path)
+        for stale in [*path.parent.glob("*.so.tmp"), *path.parent.glob("*.build")]:  # a killed build's (the lock
+            shutil.rmtree(stale) if stale.is_dir() else stale.unlink(missing_ok=True)  # is ours: none runs now)
+        logger.info("Building PocketDP3's C++ operators (once per machine and torch version) into %s", path)
         start = time.perf_counter()
-        fd, tmp = tempfile.mkstemp(suffix=".so.tmp", dir=path.parent)
-        os.close(fd)
+        work = Path(tempfile.mkdtemp(suffix=".build", dir=path.parent))
         try:
-            result = subprocess.run(compile_command(cxx, SOURCE, Path(tmp)), capture_output=True, text=True)
-            if result.returncode != 0:
-                tail = "\n".join(result.stderr.strip().splitlines()[-15:])
-                raise NativeBuildError(f"{cxx} failed to build {SOURCE.name} (exit {result.returncode}):\n{tail}")
+            library = work / path.name
+            compiles, link = compile_commands(cxx, SOURCES, library)
+            _run_all(compiles, [s.name for s in SOURCES])
+            _run_all([link], [path.name])
             umask = os.umask(0)
             os.umask(umask)
-            os.chmod(tmp, 0o755 & ~umask)  # mkstemp's file is private; the library is read like any other
-            os.replace(tmp, path)
+            os.chmod(library, 0o755 & ~umask)  # as any library is read, whatever the folder's mode
+            os.replace(library, path)
         finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        logger.info("Built PocketDP3's C++ winner search in %.0f s", time.perf_counter() - start)
+            shutil.rmtree(work, ignore_errors=True)
+        logger.info("Built PocketDP3's C++ operators in %.0f s", time.perf_counter() - start)
     return path
 
 
-def winner_search_op() -> Callable:
-    """``torch.ops.lerobot_pocketdp3.pointnet_winner_search``, built and loaded once per process; one
-    :class:`NativeBuildError` when that cannot be done here (the same error again on every later call, without a
-    second try)."""
-    op = _load_winner_search()
-    if isinstance(op, NativeBuildError):
-        raise op
-    return op
+def load() -> None:
+    """Builds (if the cache lacks it) and loads the library, once per process; one :class:`NativeBuildError` when
+    that cannot be done here (the same error again on every later call, without a second try)."""
+    failure = _load_library()
+    if failure is not None:
+        raise failure
 
 
 @functools.cache
-def _load_winner_search() -> Callable | NativeBuildError:
+def _load_library() -> NativeBuildError | None:
     try:
-        path = build()
-        torch.ops.load_library(str(path))
+        torch.ops.load_library(str(build()))
     except NativeBuildError as e:
         return e
     except OSError as e:
-        return NativeBuildError(f"could not load the C++ winner search: {e}")
+        return NativeBuildError(f"could not load PocketDP3's C++ operators: {e}")
+    return None
+
+
+def winner_search_op() -> Callable:
+    """``torch.ops.lerobot_pocketdp3.pointnet_winner_search`` (:func:`load` first)."""
+    load()
     return torch.ops.lerobot_pocketdp3.pointnet_winner_search
 
 
 def winner_backward_op() -> Callable:
-    """``torch.ops.lerobot_pocketdp3.pointnet_winner_backward``, from the library of :func:`winner_search_op`."""
-    winner_search_op()
+    """``torch.ops.lerobot_pocketdp3.pointnet_winner_backward`` (:func:`load` first)."""
+    load()
     return torch.ops.lerobot_pocketdp3.pointnet_winner_backward
+
+
+def farthest_point_sampling_op() -> Callable:
+    """``torch.ops.lerobot_pocketdp3.farthest_point_sampling`` (:func:`load` first): ``(points (M, 3) float32,
+    n_samples, start) -> (n_samples,) int64`` indices, exact farthest point sampling from ``start`` with every point
+    checked at every step; among points equally far, the first. Points must be finite."""
+    load()
+    return torch.ops.lerobot_pocketdp3.farthest_point_sampling
 
 
 def winner_search_op_for(setting: str) -> Callable:
@@ -176,6 +210,22 @@ def winner_search_available() -> bool:
         logger.warning(
             "PocketDP3 could not build its C++ winner search (%s); training on this CPU uses the slower eager "
             "search (--policy.pointnet_winner_search=eager to choose it and skip this attempt)",
+            e,
+        )
+        return False
+    return True
+
+
+@functools.cache
+def farthest_point_sampling_available() -> bool:
+    """Whether :func:`farthest_point_sampling_op` works here; where it does not, one warning says so and what runs
+    instead."""
+    try:
+        farthest_point_sampling_op()
+    except NativeBuildError as e:
+        logger.warning(
+            "PocketDP3 could not build its C++ operators (%s); farthest point sampling with fps_search_height=0 "
+            "searches the KD-tree of fps_tree_height instead (the same start and points, ties aside; slower)",
             e,
         )
         return False
