@@ -144,11 +144,11 @@ def main() -> None:
         default=[1, 2],
         help="torch thread counts of the depth step's chain (default 1 2); the baselines run at --threads",
     )
+    parser.add_argument("--rounds", type=int, default=10, help="rounds of every chain in turn (default 10)")
     parser.add_argument(
         "--fps-search-heights",
-        type=lambda v: None if v == "default" else int(v),
         nargs="+",
-        default=[None, 0],
+        default=["default", "0"],
         help="the depth step's FPS search heights (config depth_fps_search_height; 'default': its default tree; "
         "0: no tree, the C++ operator) (default: default 0)",
     )
@@ -190,7 +190,11 @@ def main() -> None:
         torch.manual_seed(0)  # the same weights for every backend
         return PocketDP3Policy(cfg).to(device).eval(), *make_pocketdp3_pre_post_processors(cfg, dataset_stats=stats)
 
-    settings = [(b, h) for b in args.backends for h in args.fps_search_heights]
+    try:
+        heights = [None if h == "default" else int(h) for h in args.fps_search_heights]
+    except ValueError:
+        parser.error(f"--fps-search-heights takes 'default' or integers, got {args.fps_search_heights}")
+    settings = [(b, h) for b in args.backends for h in heights]
     policies = {key: policy_for(*key) for key in dict.fromkeys([("eager", None), *settings])}
     chains = {}
     for threads in args.policy_threads:  # one thread count after the other (an idle OpenMP team can linger)
@@ -213,25 +217,31 @@ def main() -> None:
         }
     )
     machine = machine_info(device)
-    results = {}
-    for name, (chain, n) in chains.items():
+    first_s = {}
+    for name, (chain, _) in chains.items():
         t0 = time.perf_counter()
         chain(frames[0], states[0])  # the compiled backend compiles here
-        first_s = time.perf_counter() - t0
+        first_s[name] = time.perf_counter() - t0
         for i in range(1, 3):  # warm-up
             chain(frames[i % len(frames)], states[i % len(states)])
-        per_stage: dict[str, list[float]] = {}
-        totals = []
-        for i in range(n):
-            st = chain(frames[i % len(frames)], states[i % len(states)])
-            for k, v in st.items():
-                per_stage.setdefault(k, []).append(v)
-            totals.append(sum(st.values()))
-        results[name] = {
-            "total": summarize(totals),
-            "stages": {k: summarize(v) for k, v in per_stage.items()},
-            "first_call_s": first_s,
+    per_stage: dict[str, dict[str, list[float]]] = {name: {} for name in chains}
+    totals: dict[str, list[float]] = {name: [] for name in chains}
+    rounds = max(1, min(args.rounds, min(n for _, n in chains.values())))
+    for r in range(rounds):  # the chains in turn, so that a slower minute of a shared machine meets every chain
+        for name, (chain, n) in chains.items():
+            for i in range(r * n // rounds, (r + 1) * n // rounds):
+                st = chain(frames[i % len(frames)], states[i % len(states)])
+                for k, v in st.items():
+                    per_stage[name].setdefault(k, []).append(v)
+                totals[name].append(sum(st.values()))
+    results = {
+        name: {
+            "total": summarize(totals[name]),
+            "stages": {k: summarize(v) for k, v in per_stage[name].items()},
+            "first_call_s": first_s[name],
         }
+        for name in chains
+    }
     torch.set_num_threads(args.threads)
     ours = next(iter(results.values()))["total"]["median_ms"]
     order = (*STAGES, "preprocess (rest)", "network", "postprocess")
@@ -252,7 +262,8 @@ def main() -> None:
     body = (
         f"Medians in ms, batch 1, PocketDP3-tiny with 2 DDIM steps, `select_action` right after `reset` (a new "
         f"chunk); {len(frames)} frames of a {TASK} expert episode at 480 x 640 (uint16 mm), cycled; {calls} calls "
-        f'per chain ({n_numpy} for the numpy FPS loop), one chain after the other. "network" is `select_action`; '
+        f"per chain ({n_numpy} for the numpy FPS loop), in {rounds} rounds of every chain in turn. "
+        '"network" is `select_action`; '
         '"first call" includes the compiled backend\'s compilation. Stage medians do not add up to the total '
         "median exactly.\n\n" + md_table(headers, rows)
     )
