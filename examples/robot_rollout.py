@@ -195,8 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         "--fps-search-height",
         type=int,
         default=None,
-        help="FPS search tree height of the depth step (4: faster, the same points except at float32 "
-        "ties; default: the checkpoint's)",
+        help="FPS search tree height of the depth step (0: no tree, PocketDP3's C++ operator, the fastest; 4: a "
+        "lower tree; both the same points except at float32 ties; default: the checkpoint's)",
     )
     p.add_argument(
         "--backend",
