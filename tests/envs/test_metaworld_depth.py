@@ -150,7 +150,7 @@ def test_lerobot_train_on_the_fly_then_lerobot_eval_on_raw_depth(recorded, tmp_p
             "--max-steps",
             "3",
             "--fps-search-height",
-            "4",
+            "0",  # the README's robot configuration: FPS with no tree, by the C++ operator
         ]
     )
     lines = [line for line in rollout.stdout.splitlines() if line.startswith("step ")]
