@@ -401,17 +401,21 @@ def farthest_point_sampling(points: NDArray, n_samples: int, *, h: int = 7, sear
         return max(1, min(height, int(math.log2(len(pts)))))
 
     height = clamp(h)
+
+    def tree_start() -> int:  # the height-h tree's first point: a one-point call builds the tree and searches nothing
+        return int(fpsample.bucket_fps_kdline_sampling(pts, 1, h=height, start_idx=0)[0])
+
     if search_h == 0:
         from lerobot_pocketdp3.network import native
 
         if native.farthest_point_sampling_available():
             import torch
 
-            start = int(fpsample.bucket_fps_kdline_sampling(pts, 1, h=height, start_idx=0)[0])
-            return pts[native.farthest_point_sampling_op()(torch.from_numpy(pts), n_samples, start).numpy()]
+            idx = native.farthest_point_sampling_op()(torch.from_numpy(pts), n_samples, tree_start())
+            return pts[idx.numpy()]
     search = clamp(search_h) if search_h else height
     if search != height:
-        start = int(fpsample.bucket_fps_kdline_sampling(pts, 1, h=height, start_idx=0)[0])
+        start = tree_start()
         swapped = pts.copy()
         swapped[[0, start]] = swapped[[start, 0]]
         idx = np.asarray(fpsample.bucket_fps_kdline_sampling(swapped, n_samples, h=search, start_idx=0), dtype=np.int64)

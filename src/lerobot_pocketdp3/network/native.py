@@ -6,8 +6,9 @@ version and source; the log says how long it took) and loads it: ``torch.ops.ler
 ``pointnet_winner_search`` and ``pointnet_winner_backward`` (the point encoder's training search) and
 ``farthest_point_sampling`` (the point pipeline's search with no tree). The shared library is cached in
 ``$TORCH_EXTENSIONS_DIR/lerobot_pocketdp3`` (default ``~/.cache/torch_extensions``), under a name that holds a hash of
-everything it was built from, so a new source, torch or CPU class builds anew. It is compiled into a temporary file and
-renamed into place: a build that fails or is interrupted leaves no library behind. Nothing is built or loaded at import.
+everything it was built from, so a new source, torch or CPU class builds anew. The sources compile side by side in a
+temporary folder, and the library is renamed into place: a build that fails or is interrupted leaves no library
+behind. Nothing is built or loaded at import.
 
 The code is compiled for the CPU class torch reports (``torch.backends.cpu.get_cpu_capability()``: AVX2 or AVX-512
 instructions where torch uses them, the compiler's defaults elsewhere), never ``-march=native``, so a cache shared
