@@ -185,7 +185,8 @@ class PocketDP3Policy(PreTrainedPolicy):
         if not actions:
             actions.extend(self.predict_action_chunk(batch, noise=noise, generator=generator).transpose(0, 1))
         elif len(actions) < self.config.n_obs_steps:  # this observation is in the next chunk's history
-            self._sampler.encode_newest(self.inference_model)
+            with torch.inference_mode():  # as the chunk's calls: a compiled program is not compiled again for it
+                self._sampler.encode_newest(self.inference_model)
         return actions.popleft()
 
     # ---- Checkpoints -----------------------------------------------------------------------------

@@ -57,8 +57,9 @@ def test_the_legacy_ddim_step_runs_compiled(policies):
 
 @pytest.mark.slow
 def test_select_action_runs_compiled_and_checks_noise_shape(policies):
-    """An episode of select_action calls: the compiled programs (history encoded as it arrives, the chunk step)
-    give the eager actions."""
+    """An episode of select_action calls: the compiled programs (history encoded as it arrives, the first chunk
+    from the features alone, the chunk step) give the eager actions; the first chunk compiles every program the
+    episode runs, so no later step compiles."""
     eager, compiled = policies
     cfg = eager.config
     g = torch.Generator().manual_seed(4)
@@ -73,6 +74,12 @@ def test_select_action_runs_compiled_and_checks_noise_shape(policies):
         torch.testing.assert_close(
             compiled.select_action(step, noise=noise), eager.select_action(step, noise=noise), atol=1e-5, rtol=1e-5
         )
+        if t == 0:  # (the module's earlier tests may have compiled `act` too)
+            programs = set(compiled._sampler._compiled)
+            assert {"encode_frame", "denoise_from", "act_with_history"} <= {name for _, name in programs}
+            graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    assert set(compiled._sampler._compiled) == programs
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
     compiled.reset()
     with pytest.raises(ValueError, match="`noise` must have shape"):
         compiled.predict_action_chunk(

@@ -85,12 +85,13 @@ class ChunkSampler:
         else:
             frames = list(self.frames)
             newest, earlier = frames[-1], frames[:-1]
-            # At an episode's first chunk the earlier frames are the newest one repeated, so it is encoded here.
-            # Eager, its feature is reused; compiled, the chunk step's program encodes it once more (one extra
-            # point-cloud pass per episode, for one compiled program fewer).
+            # At an episode's first chunk the earlier frames are the newest one repeated, so it is encoded here and
+            # its feature reused: the chunk is denoised from the features alone (a program of its own, compiled).
             self._encode(model, earlier)
             x = self._initial_noise(newest.pointcloud, noise, generator)
-            if newest.feature is not None and self.config.inference_backend != "compile":
+            if newest.feature is not None:
+                if earlier and self.config.inference_backend == "compile":
+                    self._compile_chunk_step(model, earlier, newest, x, steps)
                 cond = torch.cat([f.feature for f in frames], dim=-1)  # (B, T * D)
                 actions = self.call(model, "denoise_from", cond, x, steps)
             elif earlier:
@@ -105,6 +106,14 @@ class ChunkSampler:
         # float32 out even under autocast (lerobot-eval with use_amp): envs take numpy float actions.
         return actions[:, start : start + self.config.n_action_steps].float()
 
+    def _compile_chunk_step(self, model: PocketDP3Model, earlier: list[Frame], newest: Frame, x: Tensor, steps) -> None:
+        """Compiled: the chunk step's program (`act_with_history`) compiled at the episode's first chunk, with that
+        chunk's inputs and its result unused, so that no later chunk waits on a compilation (seconds to a minute);
+        once per model."""
+        if (id(model), "act_with_history") not in self._compiled:
+            history = torch.cat([f.feature for f in earlier], dim=-1)  # (B, (T-1) * D)
+            self.call(model, "act_with_history", history, newest.pointcloud, newest.state, x, steps)
+
     def _encode(self, model: PocketDP3Model, frames: list[Frame]) -> None:
         """Computes the features of the frames that have none yet (a frame repeated in the history, once)."""
         for frame in frames:
@@ -116,8 +125,7 @@ class ChunkSampler:
         return initial_noise(shape, pointcloud.device, noise, generator)
 
     def call(self, model: PocketDP3Model, name: str, *args):
-        """`model.<name>(*args)` (`act`, `act_with_history`, `encode_frame`; `denoise_from` eager only), eager or
-        compiled.
+        """`model.<name>(*args)` (`act`, `act_with_history`, `encode_frame`, `denoise_from`), eager or compiled.
 
         Compiled: through torch.compile (Inductor), compiled on its first call for each input shape, dtype and
         device, then one fused program per call; the same inputs give the eager values to float rounding

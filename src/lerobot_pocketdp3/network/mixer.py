@@ -61,13 +61,18 @@ class DiffusionMixer(TokenDenoiser):
 
         The condition depends on the timestep and the observation only, so a whole DDIM run needs one
         timestep MLP, one condition projection and one modulation MLP per block, batched over the steps. The
-        timesteps' sinusoidal embeddings (constants) are computed once per device.
+        timesteps' sinusoidal embeddings (constants) are computed once per device; a compiled program computes them
+        itself (a cache read there would be guarded on, and its first filling would compile the program again).
         """
         key = (timesteps, global_cond.device)
-        if key not in self._embeddings:
-            t = torch.tensor(timesteps, device=global_cond.device)
-            self._embeddings[key] = sinusoidal_embedding(t, self.timestep_embed_dim)  # (S, E)
-        t = self.timestep_proj(self.timestep_mlp(self._embeddings[key]))
+        if torch.compiler.is_compiling():
+            embeddings = sinusoidal_embedding(torch.tensor(timesteps, device=key[1]), self.timestep_embed_dim)
+        else:
+            if key not in self._embeddings:
+                t = torch.tensor(timesteps, device=global_cond.device)
+                self._embeddings[key] = sinusoidal_embedding(t, self.timestep_embed_dim)  # (S, E)
+            embeddings = self._embeddings[key]
+        t = self.timestep_proj(self.timestep_mlp(embeddings))
         c = t[:, None] + self.cond_proj(global_cond)[None]  # (S, B, D)
         return [block.modulation(c).unsqueeze(2) for block in self.blocks]
 
