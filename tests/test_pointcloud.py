@@ -406,7 +406,7 @@ def test_fps_operator_refuses_bad_input_with_one_error(points, n, start, message
 
 def test_fps_without_a_tree_falls_back_to_the_tree_with_one_warning(monkeypatch, caplog):
     """Where the C++ operator cannot be built, search height 0 searches the height-h tree (the default's points)
-    and says so once; not at all when it can (the cached check cleared around the test)."""
+    and says so once; where it can, it says nothing (the cached check cleared around the test)."""
     import logging
 
     from lerobot_pocketdp3.network import native
@@ -427,3 +427,8 @@ def test_fps_without_a_tree_falls_back_to_the_tree_with_one_warning(monkeypatch,
         native.farthest_point_sampling_available.cache_clear()
     warnings = [r.getMessage() for r in caplog.records if "could not build its C++ operators" in r.getMessage()]
     assert len(warnings) == 1 and "fps_search_height=0" in warnings[0]
+    monkeypatch.undo()
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="lerobot_pocketdp3.network.native"):
+        farthest_point_sampling(pts, 64, search_h=0)
+    assert not caplog.records
