@@ -13,6 +13,7 @@ from torch import Tensor
 
 from ..configuration_pocketdp3 import OBS_POINTCLOUD, PocketDP3Config
 from .compiled import call_compiled, compile_static
+from .mixer import DiffusionMixer
 from .model import PocketDP3Model
 from .sampler import ddim_steps, initial_noise
 
@@ -81,7 +82,8 @@ class ChunkSampler:
         if not self.frames:
             pointcloud = batch[OBS_POINTCLOUD]
             x = self._initial_noise(pointcloud, noise, generator)
-            actions = self.call(model, "act", pointcloud, batch.get(OBS_STATE), x, steps)
+            native = self.native_mixer(model, x)
+            actions = self.call(model, "act", pointcloud, batch.get(OBS_STATE), x, steps, native)
         else:
             frames = list(self.frames)
             newest, earlier = frames[-1], frames[:-1]
@@ -89,30 +91,48 @@ class ChunkSampler:
             # its feature reused: the chunk is denoised from the features alone (a program of its own, compiled).
             self._encode(model, earlier)
             x = self._initial_noise(newest.pointcloud, noise, generator)
+            native = self.native_mixer(model, x)
             if newest.feature is not None:
                 if earlier and self.config.inference_backend == "compile":
-                    self._compile_chunk_step(model, earlier, newest, x, steps)
+                    self._compile_chunk_step(model, earlier, newest, x, steps, native)
                 cond = torch.cat([f.feature for f in frames], dim=-1)  # (B, T * D)
-                actions = self.call(model, "denoise_from", cond, x, steps)
+                actions = self.call(model, "denoise_from", cond, x, steps, native)
             elif earlier:
                 history = torch.cat([f.feature for f in earlier], dim=-1)  # (B, (T-1) * D)
                 actions, newest.feature = self.call(
-                    model, "act_with_history", history, newest.pointcloud, newest.state, x, steps
+                    model, "act_with_history", history, newest.pointcloud, newest.state, x, steps, native
                 )
             else:  # n_obs_steps == 1
                 state = newest.state.unsqueeze(1) if newest.state is not None else None
-                actions = self.call(model, "act", newest.pointcloud.unsqueeze(1), state, x, steps)
+                actions = self.call(model, "act", newest.pointcloud.unsqueeze(1), state, x, steps, native)
         start = self.config.n_obs_steps - 1
         # float32 out even under autocast (lerobot-eval with use_amp): envs take numpy float actions.
         return actions[:, start : start + self.config.n_action_steps].float()
 
-    def _compile_chunk_step(self, model: PocketDP3Model, earlier: list[Frame], newest: Frame, x: Tensor, steps) -> None:
+    def _compile_chunk_step(
+        self, model: PocketDP3Model, earlier: list[Frame], newest: Frame, x: Tensor, steps, native: bool
+    ) -> None:
         """Compiled: the chunk step's program (`act_with_history`) compiled at the episode's first chunk, with that
         chunk's inputs and its result unused, so that no later chunk waits on a compilation (seconds to a minute);
         once per model."""
         if (id(model), "act_with_history") not in self._compiled:
             history = torch.cat([f.feature for f in earlier], dim=-1)  # (B, (T-1) * D)
-            self.call(model, "act_with_history", history, newest.pointcloud, newest.state, x, steps)
+            self.call(model, "act_with_history", history, newest.pointcloud, newest.state, x, steps, native)
+
+    def native_mixer(self, model: PocketDP3Model, x: Tensor) -> bool:
+        """Whether the chunk's Diffusion Mixer steps run as PocketDP3's C++ operator (``mixer_step``): with the
+        compiled backend, on a CPU, in float32 (the weights and the sample, no autocast), where the operator builds
+        (else one warning, and the steps are Inductor code). The operator is one call per step instead of a few
+        dozen matrix products and kernels, each short at batch 1; the ablation denoisers have none."""
+        if self.config.inference_backend != "compile" or x.device.type != "cpu":
+            return False
+        if not isinstance(model.denoiser, DiffusionMixer) or torch.is_autocast_enabled("cpu"):
+            return False
+        if model.denoiser.input_proj.weight.dtype != torch.float32:
+            return False
+        from . import native
+
+        return native.mixer_step_available()
 
     def _encode(self, model: PocketDP3Model, frames: list[Frame]) -> None:
         """Computes the features of the frames that have none yet (a frame repeated in the history, once)."""
@@ -126,6 +146,7 @@ class ChunkSampler:
 
     def call(self, model: PocketDP3Model, name: str, *args):
         """`model.<name>(*args)` (`act`, `act_with_history`, `encode_frame`, `denoise_from`), eager or compiled.
+        `native_mixer`, the last argument of all but `encode_frame`, is :meth:`native_mixer`'s answer.
 
         Compiled: through torch.compile (Inductor), compiled on its first call for each input shape, dtype and
         device, then one fused program per call; the same inputs give the eager values to float rounding

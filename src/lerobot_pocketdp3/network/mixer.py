@@ -76,9 +76,28 @@ class DiffusionMixer(TokenDenoiser):
         c = t[:, None] + self.cond_proj(global_cond)[None]  # (S, B, D)
         return [block.modulation(c).unsqueeze(2) for block in self.blocks]
 
-    def denoise(self, sample: Tensor, modulations: list[Tensor]) -> Tensor:
-        """Inference: forward() with the blocks' modulations given, (B, H, A), K x (B, 1, 3D) -> (B, H, A)."""
+    def denoise(self, sample: Tensor, modulations: list[Tensor], native: bool = False) -> Tensor:
+        """Inference: forward() with the blocks' modulations given, (B, H, A), K x (B, 1, 3D) -> (B, H, A).
+
+        `native`: the step is PocketDP3's C++ operator (``torch.ops.lerobot_pocketdp3.mixer_step``, float32 on a
+        CPU; the caller checks that it is available), the same computation to float rounding."""
+        if native:
+            modulation = torch.stack(modulations).squeeze(2)  # (K, B, 3D)
+            weights, eps = self.step_weights()
+            return torch.ops.lerobot_pocketdp3.mixer_step(sample, modulation, weights, eps)
         x = self.input_proj(sample)  # (B, H, D)
         for block, modulation in zip(self.blocks, modulations, strict=True):
             x = block.mix(x, modulation)
         return self.output_proj(x)
+
+    def step_weights(self) -> tuple[list[Tensor], list[float]]:
+        """The weights of a denoising step in the C++ operator's order, and its LayerNorms' eps (2 per block): the
+        input projection's weight and bias; per block the temporal LayerNorm's weight and bias, the temporal MLP's
+        two Linears' weights and biases, then the same four for the channel side; the output projection's."""
+        weights = [self.input_proj.weight, self.input_proj.bias]
+        eps = []
+        for block in self.blocks:
+            for norm, mlp_ in ((block.norm_temporal, block.temporal_mlp), (block.norm_channel, block.channel_mlp)):
+                weights += [norm.weight, norm.bias, mlp_[0].weight, mlp_[0].bias, mlp_[2].weight, mlp_[2].bias]
+                eps.append(norm.eps)
+        return [*weights, self.output_proj.weight, self.output_proj.bias], eps

@@ -103,9 +103,10 @@ class PocketDP3Model(nn.Module):
         x = initial_noise(shape, cond.device, noise, generator)
         return self.denoise_from(cond, x, ddim_steps(scheduler, num_inference_steps, ddim_variant))
 
-    def denoise_from(self, cond: Tensor, x: Tensor, steps: list[DDIMStep]) -> Tensor:
+    def denoise_from(self, cond: Tensor, x: Tensor, steps: list[DDIMStep], native_mixer: bool = False) -> Tensor:
         """The DDIM loop from the initial sample: condition (B, G), noise (B, H, A) -> actions (B, H, A), in the
-        condition's dtype."""
+        condition's dtype. `native_mixer`: each Diffusion Mixer step is the C++ operator
+        (:meth:`~.mixer.DiffusionMixer.denoise`)."""
         x = x.to(cond.dtype)
         if not isinstance(self.denoiser, DiffusionMixer):  # the ablation denoisers: one plain call per step
             for step in steps:
@@ -113,28 +114,36 @@ class PocketDP3Model(nn.Module):
             return x
         modulations = self.denoiser.modulations(tuple(step.timestep for step in steps), cond)  # K x (S, B, 1, 3D)
         for i, step in enumerate(steps):
-            pred = self.denoiser.denoise(x, [m[i] for m in modulations])
+            pred = self.denoiser.denoise(x, [m[i] for m in modulations], native=native_mixer)
             x = step(pred, x)
         return x
 
-    def act(self, pointcloud: Tensor, state: Tensor | None, noise: Tensor, steps: list[DDIMStep]) -> Tensor:
+    def act(
+        self, pointcloud: Tensor, state: Tensor | None, noise: Tensor, steps: list[DDIMStep], native_mixer: bool = False
+    ) -> Tensor:
         """Observation to actions in one function: pointcloud (B, T, N, C), state (B, T, S), noise (B, H, A) ->
         normalised actions (B, H, A)."""
-        return self.denoise_from(self.obs_encoder(pointcloud, state), noise, steps)
+        return self.denoise_from(self.obs_encoder(pointcloud, state), noise, steps, native_mixer)
 
     def encode_frame(self, pointcloud: Tensor, state: Tensor | None) -> Tensor:
         """One observation step's part of the condition: pointcloud (B, N, C), state (B, S) -> (B, D)."""
         return self.obs_encoder.encode_steps(pointcloud, state)
 
     def act_with_history(
-        self, history: Tensor, pointcloud: Tensor, state: Tensor | None, noise: Tensor, steps: list[DDIMStep]
+        self,
+        history: Tensor,
+        pointcloud: Tensor,
+        state: Tensor | None,
+        noise: Tensor,
+        steps: list[DDIMStep],
+        native_mixer: bool = False,
     ) -> tuple[Tensor, Tensor]:
         """The chunk step of a running episode, whose earlier steps were encoded as they arrived: their features
         history (B, (T-1) * D), the newest step pointcloud (B, N, C), state (B, S), noise (B, H, A) -> normalised
         actions (B, H, A) and the newest step's feature (B, D), for the next chunks. The same condition as `act` on
         the T steps: steps are encoded independently."""
         feature = self.encode_frame(pointcloud, state)  # (B, D)
-        return self.denoise_from(torch.cat([history, feature], dim=-1), noise, steps), feature
+        return self.denoise_from(torch.cat([history, feature], dim=-1), noise, steps, native_mixer), feature
 
 
 def _rename_legacy_keys(module: PocketDP3Model, state_dict: dict, prefix: str, *args) -> None:

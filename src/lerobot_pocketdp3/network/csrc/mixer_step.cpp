@@ -1,0 +1,225 @@
+// One denoising step of the Diffusion Mixer at inference, as one CPU operator: the input projection, the blocks
+// (temporal mixing, channel mixing, the gated modulation) and the output projection, for modulations computed
+// beforehand (DiffusionMixer.modulations).
+//
+// Built on first use by lerobot_pocketdp3/network/native.py, in one library with the other operators; registered as
+// torch.ops.lerobot_pocketdp3.mixer_step, with a Meta kernel so that torch.compile can place it in a program.
+//
+// A chunk's activations (H x D floats) stay in the thread's buffers for the whole step. Every Linear is one product
+// Y (N x L) = W (N x K) @ X (K x L) + bias with W the Linear's own (out, in) weight: the temporal MLP's on the chunk
+// as it is (H x D, L = D), the channel MLP's on its transpose (D x H, L = H). The product's kernel holds a tile of
+// 4 rows x 16 columns of Y in vector registers, so each weight is read once per tile. SiLU's exp is a polynomial
+// (below) that vectorizes. The batch's chunks are spread over torch's threads.
+
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+namespace {
+
+typedef float v8 __attribute__((vector_size(32)));
+typedef float v8u __attribute__((vector_size(32), aligned(4)));  // an unaligned load or store
+typedef int32_t v8i __attribute__((vector_size(32)));
+
+// exp(x): x = n ln2 + r with |r| <= ln2 / 2 (ln2 in two parts), exp(r) by its Taylor polynomial of degree 7
+// (relative error under 2e-7), times 2^n put in the exponent bits. x is clamped to [-87, 88], where 2^n is a normal
+// float; SiLU, its only user here, is 0 or x to float precision beyond that.
+inline v8 exp_v8(v8 x) {
+  x = x < -87.f ? v8{} - 87.f : x;
+  x = x > 88.f ? v8{} + 88.f : x;
+  const v8 t = x * 1.44269504088896341f;
+  const v8i n = __builtin_convertvector(t + (t < 0.f ? v8{} - 0.5f : v8{} + 0.5f), v8i);  // round half away
+  const v8 nf = __builtin_convertvector(n, v8);
+  const v8 r = (x - nf * 0.693145751953125f) - nf * 1.428606765330187045e-06f;
+  v8 p = v8{} + 1.f / 5040.f;
+  p = p * r + 1.f / 720.f;
+  p = p * r + 1.f / 120.f;
+  p = p * r + 1.f / 24.f;
+  p = p * r + 1.f / 6.f;
+  p = p * r + 0.5f;
+  p = p * r + 1.f;
+  p = p * r + 1.f;
+  return p * reinterpret_cast<v8>((n + 127) << 23);
+}
+
+inline v8 silu_v8(v8 x) { return x / (1.f + exp_v8(-x)); }
+
+inline float silu(float x) {
+  v8 v = v8{} + x;
+  return silu_v8(v)[0];
+}
+
+// Rows [r0, r0 + R) and columns [c0, c0 + 8 V) of Y = W @ X + bias (SiLU after, with Silu).
+template <int R, int V, bool Silu>
+inline void tile(const float* __restrict w, const float* __restrict bias, const float* __restrict x,
+                 float* __restrict y, int64_t k, int64_t l, int64_t r0, int64_t c0) {
+  v8 acc[R][V];
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < V; ++v) acc[r][v] = v8{} + bias[r0 + r];
+  for (int64_t j = 0; j < k; ++j) {
+    v8 xv[V];
+    for (int v = 0; v < V; ++v) xv[v] = *reinterpret_cast<const v8u*>(x + j * l + c0 + 8 * v);
+    for (int r = 0; r < R; ++r) {
+      const float a = w[(r0 + r) * k + j];
+      for (int v = 0; v < V; ++v) acc[r][v] += a * xv[v];
+    }
+  }
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < V; ++v)
+      *reinterpret_cast<v8u*>(y + (r0 + r) * l + c0 + 8 * v) = Silu ? silu_v8(acc[r][v]) : acc[r][v];
+}
+
+template <int R, bool Silu>
+inline void row_block(const float* w, const float* bias, const float* x, float* y, int64_t k, int64_t l, int64_t r0) {
+  int64_t c0 = 0;
+  for (; c0 + 16 <= l; c0 += 16) tile<R, 2, Silu>(w, bias, x, y, k, l, r0, c0);
+  for (; c0 + 8 <= l; c0 += 8) tile<R, 1, Silu>(w, bias, x, y, k, l, r0, c0);
+  for (; c0 < l; ++c0)  // the columns past the last multiple of 8
+    for (int r = 0; r < R; ++r) {
+      float v = bias[r0 + r];
+      for (int64_t j = 0; j < k; ++j) v += w[(r0 + r) * k + j] * x[j * l + c0];
+      y[(r0 + r) * l + c0] = Silu ? silu(v) : v;
+    }
+}
+
+// Y (n x l) = W (n x k) @ X (k x l) + bias (n), then SiLU with Silu; rows of X and Y are contiguous.
+template <bool Silu>
+void linear(const float* w, const float* bias, const float* x, float* y, int64_t n, int64_t k, int64_t l) {
+  int64_t r0 = 0;
+  for (; r0 + 4 <= n; r0 += 4) row_block<4, Silu>(w, bias, x, y, k, l, r0);
+  for (; r0 < n; ++r0) row_block<1, Silu>(w, bias, x, y, k, l, r0);
+}
+
+// LayerNorm over each of the h rows of width d: x (h x d) -> y.
+void layer_norm(const float* x, const float* gamma, const float* beta, float eps, float* y, int64_t h, int64_t d) {
+  for (int64_t t = 0; t < h; ++t) {
+    const float* row = x + t * d;
+    float sum = 0.f;
+#pragma omp simd reduction(+ : sum)
+    for (int64_t c = 0; c < d; ++c) sum += row[c];
+    const float mean = sum / static_cast<float>(d);
+    float squares = 0.f;
+#pragma omp simd reduction(+ : squares)
+    for (int64_t c = 0; c < d; ++c) squares += (row[c] - mean) * (row[c] - mean);
+    const float inv = 1.f / std::sqrt(squares / static_cast<float>(d) + eps);
+#pragma omp simd
+    for (int64_t c = 0; c < d; ++c) y[t * d + c] = (row[c] - mean) * inv * gamma[c] + beta[c];
+  }
+}
+
+constexpr int64_t kPerBlock = 12;  // norm_temporal w, b; temporal_mlp W1, b1, W2, b2; norm_channel w, b; channel_mlp ...
+
+at::Tensor mixer_step(const at::Tensor& sample, const at::Tensor& modulation, at::TensorList weights,
+                      at::ArrayRef<double> eps) {
+  TORCH_CHECK(sample.device().is_cpu() && modulation.device().is_cpu(), "mixer_step runs on the CPU, got ",
+              sample.device(), " and ", modulation.device());
+  TORCH_CHECK(sample.scalar_type() == at::kFloat && modulation.scalar_type() == at::kFloat,
+              "mixer_step needs float32, got ", sample.scalar_type(), " and ", modulation.scalar_type());
+  TORCH_CHECK(sample.dim() == 3, "sample must be (B, H, A), got ", sample.sizes());
+  TORCH_CHECK(weights.size() >= 4 && (weights.size() - 4) % kPerBlock == 0,
+              "weights must be the input projection's 2, 12 per block and the output projection's 2, got ",
+              weights.size());
+  const int64_t n_blocks = static_cast<int64_t>(weights.size() - 4) / kPerBlock;
+  TORCH_CHECK(static_cast<int64_t>(eps.size()) == 2 * n_blocks, "eps must hold 2 per block (", 2 * n_blocks,
+              "), got ", eps.size());
+  const int64_t b = sample.size(0), h = sample.size(1), a = sample.size(2);
+  const int64_t d = weights[0].size(0);
+  TORCH_CHECK(modulation.dim() == 3 && modulation.size(0) == n_blocks && modulation.size(1) == b &&
+                  modulation.size(2) == 3 * d,
+              "modulation must be (blocks, B, 3 D) = (", n_blocks, ", ", b, ", ", 3 * d, "), got ",
+              modulation.sizes());
+  std::vector<at::Tensor> held;  // contiguous float32 CPU copies where needed, alive for the call
+  held.reserve(weights.size());
+  for (const at::Tensor& w : weights) {
+    TORCH_CHECK(w.device().is_cpu() && w.scalar_type() == at::kFloat, "mixer_step needs float32 CPU weights, got ",
+                w.scalar_type(), " on ", w.device());
+    held.push_back(w.contiguous());
+  }
+  auto p = [&](int64_t i) { return held[i].data_ptr<float>(); };
+  const int64_t ht = weights[4].size(0), dc = weights[10].size(0);  // the temporal and channel MLPs' hidden widths
+  TORCH_CHECK(weights[0].sizes() == at::IntArrayRef({d, a}), "input projection must be (D, A) = (", d, ", ", a,
+              "), got ", weights[0].sizes());
+  for (int64_t blk = 0; blk < n_blocks; ++blk) {
+    const int64_t o = 2 + kPerBlock * blk;
+    TORCH_CHECK(weights[o + 2].sizes() == at::IntArrayRef({ht, h}) && weights[o + 4].sizes() == at::IntArrayRef({h, ht}) &&
+                    weights[o + 8].sizes() == at::IntArrayRef({dc, d}) &&
+                    weights[o + 10].sizes() == at::IntArrayRef({d, dc}),
+                "block ", blk, "'s MLP weights do not fit a chunk of horizon ", h, " and width ", d);
+  }
+  TORCH_CHECK(weights[2 + kPerBlock * n_blocks].sizes() == at::IntArrayRef({a, d}),
+              "output projection must be (A, D) = (", a, ", ", d, "), got ", weights[2 + kPerBlock * n_blocks].sizes());
+
+  const at::Tensor s = sample.contiguous();
+  const at::Tensor m = modulation.contiguous();
+  at::Tensor out = at::empty({b, h, a}, sample.options());
+  const float* sp = s.data_ptr<float>();
+  const float* mp = m.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  at::parallel_for(0, b, 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> x(h * d), xn(h * d), xt(d * h), hidden(std::max(ht * d, dc * h)), mixed(h * d);
+    for (int64_t bi = begin; bi < end; ++bi) {
+      const float* in_w = p(0);
+      const float* in_b = p(1);
+      for (int64_t t = 0; t < h; ++t)
+        for (int64_t c = 0; c < d; ++c) {
+          float v = in_b[c];
+          for (int64_t j = 0; j < a; ++j) v += sp[(bi * h + t) * a + j] * in_w[c * a + j];
+          x[t * d + c] = v;
+        }
+      for (int64_t blk = 0; blk < n_blocks; ++blk) {
+        const int64_t o = 2 + kPerBlock * blk;
+        // temporal: x += (W2 @ SiLU(W1 @ LN(x) + b1) + b2), mixing the H steps of each channel
+        layer_norm(x.data(), p(o), p(o + 1), static_cast<float>(eps[2 * blk]), xn.data(), h, d);
+        linear<true>(p(o + 2), p(o + 3), xn.data(), hidden.data(), ht, h, d);
+        linear<false>(p(o + 4), p(o + 5), hidden.data(), mixed.data(), h, ht, d);
+        for (int64_t i = 0; i < h * d; ++i) x[i] += mixed[i];
+        // channel: x += (W2 @ SiLU(W1 @ LN(x)^T + b1) + b2)^T, mixing the D channels of each step
+        layer_norm(x.data(), p(o + 6), p(o + 7), static_cast<float>(eps[2 * blk + 1]), xn.data(), h, d);
+        for (int64_t t = 0; t < h; ++t)
+          for (int64_t c = 0; c < d; ++c) xt[c * h + t] = xn[t * d + c];
+        linear<true>(p(o + 8), p(o + 9), xt.data(), hidden.data(), dc, d, h);
+        linear<false>(p(o + 10), p(o + 11), hidden.data(), xt.data(), d, dc, h);
+        // x + gate * (x * (1 + scale) + shift), modulation = [gate, scale, shift]
+        const float* gate = mp + (blk * b + bi) * 3 * d;
+        const float* scale = gate + d;
+        const float* shift = gate + 2 * d;
+        for (int64_t t = 0; t < h; ++t)
+#pragma omp simd
+          for (int64_t c = 0; c < d; ++c) {
+            const float v = x[t * d + c] + xt[c * h + t];
+            x[t * d + c] = v + gate[c] * (v * (1.f + scale[c]) + shift[c]);
+          }
+      }
+      const float* out_w = p(2 + kPerBlock * n_blocks);
+      const float* out_b = p(3 + kPerBlock * n_blocks);
+      for (int64_t t = 0; t < h; ++t)
+        for (int64_t j = 0; j < a; ++j) {
+          float v = 0.f;
+#pragma omp simd reduction(+ : v)
+          for (int64_t c = 0; c < d; ++c) v += x[t * d + c] * out_w[j * d + c];
+          op[(bi * h + t) * a + j] = v + out_b[j];
+        }
+    }
+  });
+  return out;
+}
+
+at::Tensor mixer_step_meta(const at::Tensor& sample, const at::Tensor& modulation, at::TensorList weights,
+                           at::ArrayRef<double> eps) {
+  return at::empty_like(sample, sample.options(), at::MemoryFormat::Contiguous);
+}
+
+}  // namespace
+
+TORCH_LIBRARY_FRAGMENT(lerobot_pocketdp3, m) {
+  m.def("mixer_step(Tensor sample, Tensor modulation, Tensor[] weights, float[] eps) -> Tensor");
+}
+
+TORCH_LIBRARY_IMPL(lerobot_pocketdp3, CPU, m) { m.impl("mixer_step", &mixer_step); }
+
+TORCH_LIBRARY_IMPL(lerobot_pocketdp3, Meta, m) { m.impl("mixer_step", &mixer_step_meta); }

@@ -1,0 +1,135 @@
+"""The Diffusion Mixer's denoising step as PocketDP3's C++ operator (``torch.ops.lerobot_pocketdp3.mixer_step``): the
+eager step's prediction to float rounding for any chunk shape, one error for every bad input, a Meta kernel for
+compiled programs, and the compiled backend's choice of it (a CPU, float32, no autocast, where it builds)."""
+
+import logging
+
+import pytest
+import torch
+from torch import nn
+
+from fixtures.configs import make_config
+from lerobot_pocketdp3.modeling_pocketdp3 import PocketDP3Policy
+from lerobot_pocketdp3.network import native
+from lerobot_pocketdp3.network.mixer import DiffusionMixer
+
+
+@pytest.fixture(autouse=True, scope="module")
+def library():
+    """The operators' library, built or found in the cache (DiffusionMixer.denoise's caller loads it)."""
+    native.load()
+
+
+def _mixer(horizon: int, hidden_size: int, num_blocks: int, action_dim: int = 4, seed: int = 0) -> DiffusionMixer:
+    config = make_config(
+        action_dim=action_dim, horizon=horizon, n_action_steps=2, hidden_size=hidden_size, num_blocks=num_blocks
+    )
+    torch.manual_seed(seed)
+    mixer = DiffusionMixer(config, action_dim, cond_dim=32).eval()
+    with torch.no_grad():  # LayerNorms away from their initial identity, so that their weights matter
+        for module in mixer.modules():
+            if isinstance(module, nn.LayerNorm):
+                module.weight.uniform_(-1.5, 1.5)
+                module.bias.uniform_(-0.5, 0.5)
+    return mixer
+
+
+def _inputs(mixer: DiffusionMixer, batch: int, horizon: int, seed: int = 1):
+    g = torch.Generator().manual_seed(seed)
+    sample = torch.randn(batch, horizon, mixer.input_proj.in_features, generator=g)
+    d = mixer.input_proj.out_features
+    modulations = [torch.randn(batch, 1, 3 * d, generator=g) for _ in mixer.blocks]
+    return sample, modulations
+
+
+@pytest.mark.parametrize(
+    "horizon,hidden_size,num_blocks",
+    [(16, 64, 4), (16, 128, 1), (12, 24, 2), (4, 16, 3), (9, 20, 1)],
+    ids=["tiny", "base-width", "column-tails", "under-a-vector", "odd"],
+)
+@pytest.mark.parametrize("batch", [1, 3])
+def test_the_operator_is_the_eager_step(horizon, hidden_size, num_blocks, batch):
+    """The same prediction as the PyTorch step to float rounding: PocketDP3's shapes, widths that are no multiple of
+    the 16 or 8 columns the products take at once, a horizon under one vector, several chunks."""
+    mixer = _mixer(horizon, hidden_size, num_blocks)
+    sample, modulations = _inputs(mixer, batch, horizon)
+    with torch.inference_mode():
+        want = mixer.denoise(sample, modulations)
+        got = mixer.denoise(sample, modulations, native=True)
+        other = mixer.denoise(sample.flip(1), modulations, native=True)
+    assert got.shape == want.shape == (batch, horizon, 4)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(other, want, atol=1e-3)  # the comparison can fail: the chunk's order matters
+
+
+def test_silu_far_from_zero_is_the_eager_silu():
+    """Hidden units driven to +-100 and beyond (where the operator's exp is clamped): SiLU is still x or 0, as in
+    PyTorch."""
+    mixer = _mixer(16, 32, 2)
+    with torch.no_grad():
+        for block in mixer.blocks:
+            for mlp in (block.temporal_mlp, block.channel_mlp):
+                mlp[0].bias.copy_(torch.linspace(-300, 300, mlp[0].bias.numel()))
+    sample, modulations = _inputs(mixer, 2, 16)
+    with torch.inference_mode():
+        want = mixer.denoise(sample, modulations)
+        got = mixer.denoise(sample, modulations, native=True)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-4)
+
+
+def test_bad_input_is_one_error():
+    op = native.mixer_step_op()
+    mixer = _mixer(16, 32, 2)
+    weights, eps = mixer.step_weights()
+    weights = [w.detach() for w in weights]
+    sample, modulations = _inputs(mixer, 2, 16)
+    modulation = torch.stack(modulations).squeeze(2)
+    with pytest.raises(RuntimeError, match="mixer_step needs float32, got Double"):
+        op(sample.double(), modulation, weights, eps)
+    with pytest.raises(RuntimeError, match=r"modulation must be \(blocks, B, 3 D\) = \(2, 2, 96\)"):
+        op(sample, modulation[:1], weights, eps)
+    with pytest.raises(RuntimeError, match="the input projection's 2, 12 per block and the output projection's 2"):
+        op(sample, modulation, weights[:-1], eps)
+    with pytest.raises(RuntimeError, match="eps must hold 2 per block"):
+        op(sample, modulation, weights, eps[:1])
+    with pytest.raises(RuntimeError, match="block 0's MLP weights do not fit a chunk of horizon 12"):
+        op(sample[:, :12], modulation, weights, eps)
+
+
+def test_the_meta_kernel_gives_the_shape():
+    """A compiled program traces the operator through its Meta kernel: the sample's shape and dtype, no data."""
+    mixer = _mixer(16, 32, 2)
+    weights, eps = mixer.step_weights()
+    meta = [w.detach().to("meta") for w in weights]
+    out = native.mixer_step_op()(torch.empty(3, 16, 4, device="meta"), torch.empty(2, 3, 96, device="meta"), meta, eps)
+    assert out.device.type == "meta" and out.shape == (3, 16, 4) and out.dtype == torch.float32
+
+
+def test_the_compiled_backend_chooses_it_on_a_cpu_in_float32(monkeypatch, caplog):
+    """Compiled, on a CPU, in float32: the operator; eager, under autocast, in bfloat16 weights or with an ablation
+    denoiser: the PyTorch steps. Where it cannot be built: one warning, and the Inductor steps."""
+    compiled = PocketDP3Policy(make_config(inference_backend="compile"))
+    sampler, model = compiled._sampler, compiled.inference_model
+    x = torch.zeros(1, compiled.config.horizon, 4)
+    assert sampler.native_mixer(model, x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not sampler.native_mixer(model, x)
+    assert not sampler.native_mixer(model.to(torch.bfloat16), x)
+    eager = PocketDP3Policy(make_config())
+    assert not eager._sampler.native_mixer(eager.inference_model, x)
+    unet = PocketDP3Policy(make_config(inference_backend="compile", denoiser="unet"))
+    assert not unet._sampler.native_mixer(unet.inference_model, x)
+
+    def fail():
+        raise native.NativeBuildError("no C++ compiler found (test)")
+
+    monkeypatch.setattr(native, "mixer_step_op", fail)
+    native.mixer_step_available.cache_clear()
+    try:
+        model = model.float()
+        with caplog.at_level(logging.WARNING, logger="lerobot_pocketdp3.network.native"):
+            assert not sampler.native_mixer(model, x) and not sampler.native_mixer(model, x)
+        warnings = [r for r in caplog.records if "Diffusion Mixer's steps as Inductor code" in r.getMessage()]
+        assert len(warnings) == 1
+    finally:
+        native.mixer_step_available.cache_clear()
