@@ -120,10 +120,11 @@ class ChunkSampler:
             self.call(model, "act_with_history", history, newest.pointcloud, newest.state, x, steps, native)
 
     def native_mixer(self, model: PocketDP3Model, x: Tensor) -> bool:
-        """Whether the chunk's Diffusion Mixer steps run as PocketDP3's C++ operator (``mixer_step``): with the
-        compiled backend, on a CPU, in float32 (the weights and the sample, no autocast), where the operator builds
-        (else one warning, and the steps are Inductor code). The operator is one call per step instead of a few
-        dozen matrix products and kernels, each short at batch 1; the ablation denoisers have none."""
+        """Whether the chunk's Diffusion Mixer modulations and steps run as PocketDP3's C++ operators
+        (``mixer_modulations``, ``mixer_step``): with the compiled backend, on a CPU, in float32 (the weights and the
+        sample, no autocast), where the operators build (else one warning, and they are Inductor code). Each is one
+        call instead of a dozen or more matrix products and kernels, each short at batch 1; the ablation denoisers
+        have none."""
         if self.config.inference_backend != "compile" or x.device.type != "cpu":
             return False
         if not isinstance(model.denoiser, DiffusionMixer) or torch.is_autocast_enabled("cpu"):
@@ -132,7 +133,7 @@ class ChunkSampler:
             return False
         from . import native
 
-        return native.mixer_step_available()
+        return native.diffusion_mixer_available()
 
     def _encode(self, model: PocketDP3Model, frames: list[Frame]) -> None:
         """Computes the features of the frames that have none yet (a frame repeated in the history, once)."""

@@ -56,13 +56,15 @@ class DiffusionMixer(TokenDenoiser):
         )
         self._embeddings: dict[tuple, Tensor] = {}  # inference: sinusoidal embeddings of fixed timesteps
 
-    def modulations(self, timesteps: tuple[int, ...], global_cond: Tensor) -> list[Tensor]:
-        """Inference: the blocks' modulations for S fixed timesteps at once, S ints, (B, G) -> K x (S, B, 1, 3D).
+    def modulations(self, timesteps: tuple[int, ...], global_cond: Tensor, native: bool = False) -> Tensor:
+        """Inference: the blocks' modulations for S fixed timesteps at once, S ints, (B, G) -> (K, S, B, 3D).
 
         The condition depends on the timestep and the observation only, so a whole DDIM run needs one
         timestep MLP, one condition projection and one modulation MLP per block, batched over the steps. The
         timesteps' sinusoidal embeddings (constants) are computed once per device; a compiled program computes them
         itself (a cache read there would be guarded on, and its first filling would compile the program again).
+        `native`: PocketDP3's C++ operator (``torch.ops.lerobot_pocketdp3.mixer_modulations``, float32 on a CPU; the
+        caller checks that it is available) computes them after the embeddings, the same values to float rounding.
         """
         key = (timesteps, global_cond.device)
         if torch.compiler.is_compiling():
@@ -72,26 +74,38 @@ class DiffusionMixer(TokenDenoiser):
                 t = torch.tensor(timesteps, device=global_cond.device)
                 self._embeddings[key] = sinusoidal_embedding(t, self.timestep_embed_dim)  # (S, E)
             embeddings = self._embeddings[key]
+        if native:
+            return torch.ops.lerobot_pocketdp3.mixer_modulations(global_cond, embeddings, self.modulation_weights())
         t = self.timestep_proj(self.timestep_mlp(embeddings))
         c = t[:, None] + self.cond_proj(global_cond)[None]  # (S, B, D)
-        return [block.modulation(c).unsqueeze(2) for block in self.blocks]
+        return torch.stack([block.modulation(c) for block in self.blocks])
 
-    def denoise(self, sample: Tensor, modulations: list[Tensor], native: bool = False) -> Tensor:
-        """Inference: forward() with the blocks' modulations given, (B, H, A), K x (B, 1, 3D) -> (B, H, A).
+    def denoise(self, sample: Tensor, modulation: Tensor, native: bool = False) -> Tensor:
+        """Inference: forward() with the blocks' modulations of this step given, (B, H, A), (K, B, 3D) -> (B, H, A).
 
         `native`: the step is PocketDP3's C++ operator (``torch.ops.lerobot_pocketdp3.mixer_step``, float32 on a
         CPU; the caller checks that it is available), the same computation to float rounding."""
         if native:
-            modulation = torch.stack(modulations).squeeze(2)  # (K, B, 3D)
             weights, eps = self.step_weights()
             return torch.ops.lerobot_pocketdp3.mixer_step(sample, modulation, weights, eps)
         x = self.input_proj(sample)  # (B, H, D)
-        for block, modulation in zip(self.blocks, modulations, strict=True):
-            x = block.mix(x, modulation)
+        for block, m in zip(self.blocks, modulation, strict=True):
+            x = block.mix(x, m.unsqueeze(1))
         return self.output_proj(x)
 
+    def modulation_weights(self) -> list[Tensor]:
+        """The weights of :meth:`modulations` in the C++ operator's order: the timestep MLP's two Linears' weights and
+        biases, the timestep projection's, the condition projection's, then each block's modulation MLP's two."""
+        weights = []
+        for linear in (self.timestep_mlp[0], self.timestep_mlp[2], self.timestep_proj, self.cond_proj):
+            weights += [linear.weight, linear.bias]
+        for block in self.blocks:
+            weights += [block.modulation[0].weight, block.modulation[0].bias]
+            weights += [block.modulation[2].weight, block.modulation[2].bias]
+        return weights
+
     def step_weights(self) -> tuple[list[Tensor], list[float]]:
-        """The weights of a denoising step in the C++ operator's order, and its LayerNorms' eps (2 per block): the
+        """The weights of :meth:`denoise` in the C++ operator's order, and its LayerNorms' eps (2 per block): the
         input projection's weight and bias; per block the temporal LayerNorm's weight and bias, the temporal MLP's
         two Linears' weights and biases, then the same four for the channel side; the output projection's."""
         weights = [self.input_proj.weight, self.input_proj.bias]

@@ -105,16 +105,17 @@ class PocketDP3Model(nn.Module):
 
     def denoise_from(self, cond: Tensor, x: Tensor, steps: list[DDIMStep], native_mixer: bool = False) -> Tensor:
         """The DDIM loop from the initial sample: condition (B, G), noise (B, H, A) -> actions (B, H, A), in the
-        condition's dtype. `native_mixer`: each Diffusion Mixer step is the C++ operator
-        (:meth:`~.mixer.DiffusionMixer.denoise`)."""
+        condition's dtype. `native_mixer`: the Diffusion Mixer's modulations and steps are its C++
+        operators (:meth:`~.mixer.DiffusionMixer.modulations`, :meth:`~.mixer.DiffusionMixer.denoise`)."""
         x = x.to(cond.dtype)
         if not isinstance(self.denoiser, DiffusionMixer):  # the ablation denoisers: one plain call per step
             for step in steps:
                 x = step(self.denoiser(x, torch.full((x.shape[0],), step.timestep, device=cond.device), cond), x)
             return x
-        modulations = self.denoiser.modulations(tuple(step.timestep for step in steps), cond)  # K x (S, B, 1, 3D)
+        timesteps = tuple(step.timestep for step in steps)
+        modulations = self.denoiser.modulations(timesteps, cond, native=native_mixer)  # (K, S, B, 3D)
         for i, step in enumerate(steps):
-            pred = self.denoiser.denoise(x, [m[i] for m in modulations], native=native_mixer)
+            pred = self.denoiser.denoise(x, modulations[:, i], native=native_mixer)
             x = step(pred, x)
         return x
 

@@ -1,11 +1,10 @@
 """PocketDP3's C++ CPU operators, built with the machine's C++ compiler on first use.
 
-The first of :func:`winner_search_op`, :func:`winner_backward_op`, :func:`farthest_point_sampling_op` and
-:func:`mixer_step_op` to be called compiles the sources in ``csrc/`` into one library against the installed torch
-(seconds, once per machine, torch version and source; the log says how long it took) and loads it:
+The first of the ``*_op`` functions below to be called compiles the sources in ``csrc/`` into one library against the
+installed torch (seconds, once per machine, torch version and source; the log says how long it took) and loads it:
 ``torch.ops.lerobot_pocketdp3``'s ``pointnet_winner_search`` and ``pointnet_winner_backward`` (the point encoder's
-training search), ``farthest_point_sampling`` (the point pipeline's search with no tree) and ``mixer_step`` (a
-Diffusion Mixer denoising step at inference, for the compiled backend on a CPU). The shared library is cached in
+training search), ``farthest_point_sampling`` (the point pipeline's search with no tree), ``mixer_modulations`` and
+``mixer_step`` (the Diffusion Mixer at inference, for the compiled backend on a CPU). The shared library is cached in
 ``$TORCH_EXTENSIONS_DIR/lerobot_pocketdp3`` (default ``~/.cache/torch_extensions``), under a name that holds a hash of
 everything it was built from, so a new source, torch or CPU class builds anew. The sources compile side by side in a
 temporary folder, and the library is renamed into place: a build that fails or is interrupted leaves no library
@@ -36,7 +35,7 @@ import torch
 logger = logging.getLogger(__name__)
 
 CSRC = Path(__file__).with_name("csrc")
-SOURCES = (CSRC / "winner_search.cpp", CSRC / "farthest_point_sampling.cpp", CSRC / "mixer_step.cpp")
+SOURCES = (CSRC / "winner_search.cpp", CSRC / "farthest_point_sampling.cpp", CSRC / "diffusion_mixer.cpp")
 
 _ARCH_FLAGS = {
     "AVX2": ["-mavx2", "-mfma", "-mf16c"],
@@ -193,11 +192,19 @@ def farthest_point_sampling_op() -> Callable:
     return torch.ops.lerobot_pocketdp3.farthest_point_sampling
 
 
+def mixer_modulations_op() -> Callable:
+    """``torch.ops.lerobot_pocketdp3.mixer_modulations`` (:func:`load` first): ``(global_cond (B, G), embeddings
+    (S, E), weights) -> (K, S, B, 3D)``, float32 on the CPU, the Diffusion Mixer's modulations of S timesteps from
+    their sinusoidal embeddings (:meth:`~.mixer.DiffusionMixer.modulation_weights` lists the weights in its order)."""
+    load()
+    return torch.ops.lerobot_pocketdp3.mixer_modulations
+
+
 def mixer_step_op() -> Callable:
     """``torch.ops.lerobot_pocketdp3.mixer_step`` (:func:`load` first): ``(sample (B, H, A), modulation (K, B, 3D),
     weights, eps) -> (B, H, A)``, float32 on the CPU, one Diffusion Mixer denoising step with the blocks' modulations
-    given (:meth:`~.mixer.DiffusionMixer.step_weights` lists the weights and eps in its order). It has a Meta kernel, so
-    a compiled program can call it."""
+    given (:meth:`~.mixer.DiffusionMixer.step_weights` lists the weights and eps in its order). Both Diffusion Mixer
+    operators have Meta kernels, so a compiled program can call them."""
     load()
     return torch.ops.lerobot_pocketdp3.mixer_step
 
@@ -244,9 +251,11 @@ def farthest_point_sampling_available() -> bool:
 
 
 @functools.cache
-def mixer_step_available() -> bool:
-    """Whether :func:`mixer_step_op` works here; where it does not, one warning says so and what runs instead."""
+def diffusion_mixer_available() -> bool:
+    """Whether :func:`mixer_modulations_op` and :func:`mixer_step_op` work here; where they do not, one warning says
+    so and what runs instead."""
     try:
+        mixer_modulations_op()
         mixer_step_op()
     except NativeBuildError as e:
         logger.warning(

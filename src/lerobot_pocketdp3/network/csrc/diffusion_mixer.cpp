@@ -1,15 +1,17 @@
-// One denoising step of the Diffusion Mixer at inference, as one CPU operator: the input projection, the blocks
-// (temporal mixing, channel mixing, the gated modulation) and the output projection, for modulations computed
-// beforehand (DiffusionMixer.modulations).
+// The Diffusion Mixer at inference as two CPU operators: the blocks' modulations of a whole DDIM run
+// (mixer_modulations: the timestep MLP and projection, the condition's projection, each block's modulation MLP), and
+// one denoising step with those modulations given (mixer_step: the input projection, the blocks' temporal mixing,
+// channel mixing and gated modulation, the output projection).
 //
 // Built on first use by lerobot_pocketdp3/network/native.py, in one library with the other operators; registered as
-// torch.ops.lerobot_pocketdp3.mixer_step, with a Meta kernel so that torch.compile can place it in a program.
+// torch.ops.lerobot_pocketdp3, each with a Meta kernel so that torch.compile can place it in a program.
 //
-// A chunk's activations (H x D floats) stay in the thread's buffers for the whole step. Every Linear is one product
-// Y (N x L) = W (N x K) @ X (K x L) + bias with W the Linear's own (out, in) weight: the temporal MLP's on the chunk
-// as it is (H x D, L = D), the channel MLP's on its transpose (D x H, L = H). The product's kernel holds a tile of
-// 4 rows x 16 columns of Y in vector registers, so each weight is read once per tile. SiLU's exp is a polynomial
-// (below) that vectorizes. The batch's chunks are spread over torch's threads.
+// In a step, a chunk's activations (H x D floats) stay in the thread's buffers. Every Linear of the blocks is one
+// product Y (N x L) = W (N x K) @ X (K x L) + bias with W the Linear's own (out, in) weight: the temporal MLP's on the
+// chunk as it is (H x D, L = D), the channel MLP's on its transpose (D x H, L = H). The product's kernel holds a tile
+// of 4 rows x 16 columns of Y in vector registers, so each weight is read once per tile. The modulations' Linears
+// act on a few rows (S timesteps x B chunks): each output is a dot product along the weight's contiguous rows. SiLU's
+// exp is a polynomial (below) that vectorizes. A step spreads the batch's chunks over torch's threads.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -112,6 +114,122 @@ void layer_norm(const float* x, const float* gamma, const float* beta, float eps
   }
 }
 
+inline float lanes_sum(v8 v) { return ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7])); }
+
+// y (m x n) = x (m x k) @ W (n x k)^T + bias (n), then SiLU with Silu: for a few rows of x, each output a dot product
+// along the rows of x and W (contiguous), two rows of x and four of W at once.
+template <bool Silu>
+void linear_few_rows(const float* __restrict x, const float* __restrict w, const float* __restrict bias,
+                     float* __restrict y, int64_t m, int64_t n, int64_t k) {
+  const int64_t kv = k / 8 * 8;
+  for (int64_t i0 = 0; i0 < m; i0 += 2) {
+    const int64_t rows = std::min<int64_t>(2, m - i0);
+    for (int64_t j0 = 0; j0 < n; j0 += 4) {
+      const int64_t cols = std::min<int64_t>(4, n - j0);
+      v8 acc[2][4] = {};
+      for (int64_t c = 0; c < kv; c += 8) {
+        v8 wv[4];
+        for (int64_t j = 0; j < 4; ++j)  // rows past n read row j0 again (never stored)
+          wv[j] = *reinterpret_cast<const v8u*>(w + (j0 + (j < cols ? j : 0)) * k + c);
+        for (int64_t i = 0; i < 2; ++i) {
+          const v8 xv = *reinterpret_cast<const v8u*>(x + (i0 + (i < rows ? i : 0)) * k + c);
+          for (int64_t j = 0; j < 4; ++j) acc[i][j] += xv * wv[j];
+        }
+      }
+      for (int64_t i = 0; i < rows; ++i)
+        for (int64_t j = 0; j < cols; ++j) {
+          float v = lanes_sum(acc[i][j]);
+          for (int64_t c = kv; c < k; ++c) v += x[(i0 + i) * k + c] * w[(j0 + j) * k + c];
+          v += bias[j0 + j];
+          y[(i0 + i) * n + j0 + j] = Silu ? silu(v) : v;
+        }
+    }
+  }
+}
+
+constexpr int64_t kHead = 8;  // timestep_mlp W1, b1, W2, b2; timestep_proj W, b; cond_proj W, b
+constexpr int64_t kPerModulation = 4;  // a block's modulation MLP: W1, b1, W2, b2
+
+std::vector<at::Tensor> float_cpu_contiguous(at::TensorList weights, const char* op) {
+  std::vector<at::Tensor> held;  // contiguous float32 CPU copies where needed, alive for the call
+  held.reserve(weights.size());
+  for (const at::Tensor& w : weights) {
+    TORCH_CHECK(w.device().is_cpu() && w.scalar_type() == at::kFloat, op, " needs float32 CPU weights, got ",
+                w.scalar_type(), " on ", w.device());
+    held.push_back(w.contiguous());
+  }
+  return held;
+}
+
+void check_linear(const at::Tensor& w, const at::Tensor& b, int64_t in, const char* name) {
+  TORCH_CHECK(w.dim() == 2 && w.size(1) == in && b.dim() == 1 && b.size(0) == w.size(0), name,
+              " must be a Linear of ", in, " inputs, got a weight ", w.sizes(), " and a bias ", b.sizes());
+}
+
+// global_cond (B, G), embeddings (S, E) -> (K, S, B, 3D): c = timestep_proj(timestep_mlp(embeddings))[s] +
+// cond_proj(global_cond)[b], then each block's modulation MLP (Linear, SiLU, Linear) on c.
+at::Tensor mixer_modulations(const at::Tensor& global_cond, const at::Tensor& embeddings, at::TensorList weights) {
+  TORCH_CHECK(global_cond.device().is_cpu() && embeddings.device().is_cpu(), "mixer_modulations runs on the CPU, got ",
+              global_cond.device(), " and ", embeddings.device());
+  TORCH_CHECK(global_cond.scalar_type() == at::kFloat && embeddings.scalar_type() == at::kFloat,
+              "mixer_modulations needs float32, got ", global_cond.scalar_type(), " and ", embeddings.scalar_type());
+  TORCH_CHECK(global_cond.dim() == 2 && embeddings.dim() == 2, "global_cond must be (B, G) and embeddings (S, E), got ",
+              global_cond.sizes(), " and ", embeddings.sizes());
+  TORCH_CHECK(weights.size() >= kHead + kPerModulation && (weights.size() - kHead) % kPerModulation == 0,
+              "weights must be the timestep MLP's 4, the timestep and condition projections' 4 and 4 per block, got ",
+              weights.size());
+  const std::vector<at::Tensor> held = float_cpu_contiguous(weights, "mixer_modulations");
+  auto p = [&](int64_t i) { return held[i].data_ptr<float>(); };
+  const int64_t b = global_cond.size(0), g = global_cond.size(1), s = embeddings.size(0), e = embeddings.size(1);
+  const int64_t n_blocks = static_cast<int64_t>(weights.size() - kHead) / kPerModulation;
+  check_linear(held[0], held[1], e, "timestep_mlp[0]");
+  const int64_t e_hidden = held[0].size(0);
+  check_linear(held[2], held[3], e_hidden, "timestep_mlp[2]");
+  check_linear(held[4], held[5], held[2].size(0), "timestep_proj");
+  const int64_t d = held[4].size(0);
+  check_linear(held[6], held[7], g, "cond_proj");
+  TORCH_CHECK(held[6].size(0) == d, "cond_proj must give ", d, " outputs (the timestep projection's), got ",
+              held[6].size(0));
+  const int64_t hidden = held[kHead].size(0), width = held[kHead + 2].size(0);
+  for (int64_t blk = 0; blk < n_blocks; ++blk) {
+    const int64_t o = kHead + kPerModulation * blk;
+    check_linear(held[o], held[o + 1], d, "a block's modulation[0]");
+    check_linear(held[o + 2], held[o + 3], hidden, "a block's modulation[2]");
+    TORCH_CHECK(held[o].size(0) == hidden && held[o + 2].size(0) == width,
+                "the blocks' modulation MLPs must have one shape, got block ", blk, "'s ", held[o].sizes(), " and ",
+                held[o + 2].sizes());
+  }
+  const at::Tensor cond = global_cond.contiguous();
+  const at::Tensor emb = embeddings.contiguous();
+  std::vector<float> t_hidden(s * e_hidden), t_out(s * held[2].size(0)), t_proj(s * d), c_proj(b * d), c(s * b * d);
+  linear_few_rows<true>(emb.data_ptr<float>(), p(0), p(1), t_hidden.data(), s, e_hidden, e);
+  linear_few_rows<false>(t_hidden.data(), p(2), p(3), t_out.data(), s, held[2].size(0), e_hidden);
+  linear_few_rows<false>(t_out.data(), p(4), p(5), t_proj.data(), s, d, held[2].size(0));
+  linear_few_rows<false>(cond.data_ptr<float>(), p(6), p(7), c_proj.data(), b, d, g);
+  for (int64_t si = 0; si < s; ++si)
+    for (int64_t bi = 0; bi < b; ++bi)
+      for (int64_t j = 0; j < d; ++j) c[(si * b + bi) * d + j] = t_proj[si * d + j] + c_proj[bi * d + j];
+  at::Tensor out = at::empty({n_blocks, s, b, width}, global_cond.options());
+  float* op = out.data_ptr<float>();
+  const int64_t rows = s * b;
+  // the blocks spread over torch's threads: their weights (most of the bytes read) are streamed side by side
+  at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> h(rows * hidden);
+    for (int64_t blk = begin; blk < end; ++blk) {
+      const int64_t o = kHead + kPerModulation * blk;
+      linear_few_rows<true>(c.data(), p(o), p(o + 1), h.data(), rows, hidden, d);
+      linear_few_rows<false>(h.data(), p(o + 2), p(o + 3), op + blk * rows * width, rows, width, hidden);
+    }
+  });
+  return out;
+}
+
+at::Tensor mixer_modulations_meta(const at::Tensor& global_cond, const at::Tensor& embeddings, at::TensorList weights) {
+  const int64_t n_blocks = static_cast<int64_t>(weights.size() - kHead) / kPerModulation;
+  return at::empty({n_blocks, embeddings.size(0), global_cond.size(0), weights[kHead + 2].size(0)},
+                   global_cond.options());
+}
+
 constexpr int64_t kPerBlock = 12;  // norm_temporal w, b; temporal_mlp W1, b1, W2, b2; norm_channel w, b; channel_mlp ...
 
 at::Tensor mixer_step(const at::Tensor& sample, const at::Tensor& modulation, at::TensorList weights,
@@ -133,13 +251,7 @@ at::Tensor mixer_step(const at::Tensor& sample, const at::Tensor& modulation, at
                   modulation.size(2) == 3 * d,
               "modulation must be (blocks, B, 3 D) = (", n_blocks, ", ", b, ", ", 3 * d, "), got ",
               modulation.sizes());
-  std::vector<at::Tensor> held;  // contiguous float32 CPU copies where needed, alive for the call
-  held.reserve(weights.size());
-  for (const at::Tensor& w : weights) {
-    TORCH_CHECK(w.device().is_cpu() && w.scalar_type() == at::kFloat, "mixer_step needs float32 CPU weights, got ",
-                w.scalar_type(), " on ", w.device());
-    held.push_back(w.contiguous());
-  }
+  const std::vector<at::Tensor> held = float_cpu_contiguous(weights, "mixer_step");
   auto p = [&](int64_t i) { return held[i].data_ptr<float>(); };
   const int64_t ht = weights[4].size(0), dc = weights[10].size(0);  // the temporal and channel MLPs' hidden widths
   TORCH_CHECK(weights[0].sizes() == at::IntArrayRef({d, a}), "input projection must be (D, A) = (", d, ", ", a,
@@ -217,9 +329,16 @@ at::Tensor mixer_step_meta(const at::Tensor& sample, const at::Tensor& modulatio
 }  // namespace
 
 TORCH_LIBRARY_FRAGMENT(lerobot_pocketdp3, m) {
+  m.def("mixer_modulations(Tensor global_cond, Tensor embeddings, Tensor[] weights) -> Tensor");
   m.def("mixer_step(Tensor sample, Tensor modulation, Tensor[] weights, float[] eps) -> Tensor");
 }
 
-TORCH_LIBRARY_IMPL(lerobot_pocketdp3, CPU, m) { m.impl("mixer_step", &mixer_step); }
+TORCH_LIBRARY_IMPL(lerobot_pocketdp3, CPU, m) {
+  m.impl("mixer_modulations", &mixer_modulations);
+  m.impl("mixer_step", &mixer_step);
+}
 
-TORCH_LIBRARY_IMPL(lerobot_pocketdp3, Meta, m) { m.impl("mixer_step", &mixer_step_meta); }
+TORCH_LIBRARY_IMPL(lerobot_pocketdp3, Meta, m) {
+  m.impl("mixer_modulations", &mixer_modulations_meta);
+  m.impl("mixer_step", &mixer_step_meta);
+}
