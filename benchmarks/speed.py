@@ -24,7 +24,9 @@ parts:
    a height-4 KD-tree from the same start point: the same points here, where no two candidates tie; an option) and
    ``fps_search_height=0`` (no tree: the C++ operator checks every point at every step, from the same start); and,
    as ``select_action`` runs a chunk step, the newest observation only encoded in the call, the previous one's
-   feature kept from the call before (a policy with ``n_action_steps=1``, so that every call samples). Control
+   feature kept from the call before (a policy with ``n_action_steps=1``, so that every call samples). On a CPU the
+   compiled rows run the Diffusion Mixer as PocketDP3's C++ operators; one row keeps it Inductor code, to show what
+   they give. Control
    steps through ``select_action``: the median of each kind of step.
 3. **Evaluation**: lerobot-eval's own ``eval_policy`` on a synchronous vector env of 20 MetaWorld envs (evaluation
    scenes, seeds 1000-1019), an untrained tiny policy so that every episode runs its 200 steps, in the same
@@ -203,6 +205,8 @@ class LatencyImpl:
         via_select: every call goes through ``select_action`` with ``n_action_steps=1``, so each is a chunk step
             whose previous observation was encoded in the call before.
         amp: bf16 autocast around the policy calls.
+        native_mixer: False: the compiled backend's Diffusion Mixer stays Inductor code where it would run as
+            PocketDP3's C++ operators (to measure what they give; not a setting of the policy).
     """
 
     def __init__(
@@ -214,6 +218,7 @@ class LatencyImpl:
         fps_search_height: int | None = None,
         via_select: bool = False,
         amp: bool = False,
+        native_mixer: bool = True,
     ):
 
         from lerobot_pocketdp3.processor_pocketdp3 import make_pocketdp3_pre_post_processors
@@ -223,6 +228,8 @@ class LatencyImpl:
         self.policy, self.same_weights = build_policy(variant, device, weights, **config)
         if compiled:
             self.policy.config.inference_backend = "compile"
+        if not native_mixer:
+            self.policy._sampler.native_mixer = lambda model, x: False
         self.policy.eval()
         settings = {} if fps_search_height is None else {"fps_search_height": fps_search_height}
         self.pipe, self.depth = synthetic_scene(**settings)
@@ -509,6 +516,11 @@ def _latency_rows(sides: Sides, amp: bool) -> list[tuple[str, str, object]]:
                 (
                     f"new, {variant}, compiled, FPS with no tree (height 0), previous observation encoded",
                     {"via_select": True, "fps_search_height": 0, "compiled": True},
+                ),
+                (
+                    f"new, {variant}, compiled, FPS with no tree (height 0), previous observation encoded, "
+                    "Diffusion Mixer as Inductor code",
+                    {"via_select": True, "fps_search_height": 0, "compiled": True, "native_mixer": False},
                 ),
             ]
         rows += [(name, base, sides.make(sides.new, "LatencyImpl", **kw, **extra)) for name, extra in new]
