@@ -94,6 +94,12 @@ def test_bad_input_is_one_error():
         op(sample, modulation, weights, eps[:1])
     with pytest.raises(RuntimeError, match="block 0's MLP weights do not fit a chunk of horizon 12"):
         op(sample[:, :12], modulation, weights, eps)
+    with pytest.raises(RuntimeError, match="block 1's LayerNorms must have 32 weights and biases"):
+        op(sample, modulation, [*weights[:15], weights[15][:-1], *weights[16:]], eps)
+    with pytest.raises(RuntimeError, match="a block's MLP Linear must be a Linear of 16 inputs"):
+        op(sample, modulation, [*weights[:5], weights[5][:-1], *weights[6:]], eps)
+    with pytest.raises(RuntimeError, match="output_proj must be a Linear of 32 inputs"):
+        op(sample, modulation, [*weights[:-1], weights[-1][:-1]], eps)
 
 
 @pytest.mark.parametrize("timesteps", [(99,), (99, 49), (80, 40, 3)])

@@ -256,15 +256,23 @@ at::Tensor mixer_step(const at::Tensor& sample, const at::Tensor& modulation, at
   const int64_t ht = weights[4].size(0), dc = weights[10].size(0);  // the temporal and channel MLPs' hidden widths
   TORCH_CHECK(weights[0].sizes() == at::IntArrayRef({d, a}), "input projection must be (D, A) = (", d, ", ", a,
               "), got ", weights[0].sizes());
+  check_linear(held[0], held[1], a, "input_proj");
   for (int64_t blk = 0; blk < n_blocks; ++blk) {
     const int64_t o = 2 + kPerBlock * blk;
     TORCH_CHECK(weights[o + 2].sizes() == at::IntArrayRef({ht, h}) && weights[o + 4].sizes() == at::IntArrayRef({h, ht}) &&
                     weights[o + 8].sizes() == at::IntArrayRef({dc, d}) &&
                     weights[o + 10].sizes() == at::IntArrayRef({d, dc}),
                 "block ", blk, "'s MLP weights do not fit a chunk of horizon ", h, " and width ", d);
+    for (const int64_t norm : {o, o + 6})
+      TORCH_CHECK(held[norm].sizes() == at::IntArrayRef({d}) && held[norm + 1].sizes() == at::IntArrayRef({d}),
+                  "block ", blk, "'s LayerNorms must have ", d, " weights and biases, got ", held[norm].sizes(), " and ",
+                  held[norm + 1].sizes());
+    for (const int64_t linear : {o + 2, o + 4, o + 8, o + 10})
+      check_linear(held[linear], held[linear + 1], held[linear].size(1), "a block's MLP Linear");
   }
   TORCH_CHECK(weights[2 + kPerBlock * n_blocks].sizes() == at::IntArrayRef({a, d}),
               "output projection must be (A, D) = (", a, ", ", d, "), got ", weights[2 + kPerBlock * n_blocks].sizes());
+  check_linear(held[2 + kPerBlock * n_blocks], held[3 + kPerBlock * n_blocks], d, "output_proj");
 
   const at::Tensor s = sample.contiguous();
   const at::Tensor m = modulation.contiguous();
