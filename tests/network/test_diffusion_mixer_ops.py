@@ -75,6 +75,7 @@ def test_silu_far_from_zero_is_the_eager_silu():
     with torch.inference_mode():
         want = mixer.denoise(sample, modulation)
         got = mixer.denoise(sample, modulation, native=True)
+    # activations in the hundreds, where one float32 ulp is about 3e-5, feed every later sum: 1e-4 absolute
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-4)
 
 
