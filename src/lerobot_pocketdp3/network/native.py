@@ -219,49 +219,45 @@ def winner_search_op_for(setting: str) -> Callable:
         ) from e
 
 
+def _works_or_warns(ops: Sequence[Callable], failure: str) -> bool:
+    """Whether the operators' accessors `ops` load the library; where they do not, one warning: `failure` with the
+    build error in place of ``{error}``."""
+    try:
+        for op in ops:
+            op()
+    except NativeBuildError as e:
+        logger.warning(failure.format(error=e))
+        return False
+    return True
+
+
 @functools.cache
 def winner_search_available() -> bool:
     """Whether :func:`winner_search_op` works here; where it does not, one warning says so and what runs instead."""
-    try:
-        winner_search_op()
-    except NativeBuildError as e:
-        logger.warning(
-            "PocketDP3 could not build its C++ winner search (%s); training on this CPU uses the slower eager "
-            "search (--policy.pointnet_winner_search=eager to choose it and skip this attempt)",
-            e,
-        )
-        return False
-    return True
+    return _works_or_warns(
+        [winner_search_op],
+        "PocketDP3 could not build its C++ winner search ({error}); training on this CPU uses the slower eager "
+        "search (--policy.pointnet_winner_search=eager to choose it and skip this attempt)",
+    )
 
 
 @functools.cache
 def farthest_point_sampling_available() -> bool:
     """Whether :func:`farthest_point_sampling_op` works here; where it does not, one warning says so and what runs
     instead."""
-    try:
-        farthest_point_sampling_op()
-    except NativeBuildError as e:
-        logger.warning(
-            "PocketDP3 could not build its C++ operators (%s); farthest point sampling with fps_search_height=0 "
-            "searches the KD-tree of fps_tree_height instead (the same start and points, ties aside; slower)",
-            e,
-        )
-        return False
-    return True
+    return _works_or_warns(
+        [farthest_point_sampling_op],
+        "PocketDP3 could not build its C++ operators ({error}); farthest point sampling with fps_search_height=0 "
+        "searches the KD-tree of fps_tree_height instead (the same start and points, ties aside; slower)",
+    )
 
 
 @functools.cache
 def diffusion_mixer_available() -> bool:
     """Whether :func:`mixer_modulations_op` and :func:`mixer_step_op` work here; where they do not, one warning says
     so and what runs instead."""
-    try:
-        mixer_modulations_op()
-        mixer_step_op()
-    except NativeBuildError as e:
-        logger.warning(
-            "PocketDP3 could not build its C++ operators (%s); the compiled inference backend runs the Diffusion "
-            "Mixer's steps as Inductor code instead (the same actions to float rounding; slower on a CPU)",
-            e,
-        )
-        return False
-    return True
+    return _works_or_warns(
+        [mixer_modulations_op, mixer_step_op],
+        "PocketDP3 could not build its C++ operators ({error}); the compiled inference backend runs the Diffusion "
+        "Mixer's steps as Inductor code instead (the same actions to float rounding; slower on a CPU)",
+    )
