@@ -26,8 +26,7 @@ parts:
    as ``select_action`` runs a chunk step, the newest observation only encoded in the call, the previous one's
    feature kept from the call before (a policy with ``n_action_steps=1``, so that every call samples). On a CPU the
    compiled rows run the Diffusion Mixer as PocketDP3's C++ operators; one row keeps it Inductor code, to show what
-   they give. Control
-   steps through ``select_action``: the median of each kind of step.
+   they give. Control steps through ``select_action``: the median of each kind of step.
 3. **Evaluation**: lerobot-eval's own ``eval_policy`` on a synchronous vector env of 20 MetaWorld envs (evaluation
    scenes, seeds 1000-1019), an untrained tiny policy so that every episode runs its 200 steps, in the same
    precision as training, each revision with its own env and policy code; wall time with its stages (render,
